@@ -1,0 +1,72 @@
+"""The fast observable path agrees with dm_control's own observables and stepping."""
+import mujoco
+import numpy as np
+import pytest
+
+from hmg.humanoid import Humanoid
+from hmg.layout import ACT_DIM, EMBEDDED_OBSERVABLES, GPT_OBSERVABLES, OBS_DIM
+
+
+@pytest.fixture(scope="module")
+def humanoid():
+    return Humanoid()
+
+
+def dm_control_observation(humanoid, name):
+    observable = humanoid.walker.observables.as_dict()[name]
+    value = observable.observation_callable(humanoid.env.physics)()  # corruptor included
+    return np.asarray(value, dtype=np.float64).reshape(-1)
+
+
+def test_model_matches_mocapact(humanoid):
+    m = humanoid.model
+    assert (m.nq, m.nv, m.nu, m.na) == (63, 62, 56, 56)
+    assert m.opt.timestep == pytest.approx(0.005)
+    np.testing.assert_array_equal(m.actuator_ctrlrange, np.tile([-1.0, 1.0], (ACT_DIM, 1)))
+    assert humanoid.actuator_names[:3] == ("headrx", "headry", "headrz")
+    assert sum(d for _, d in GPT_OBSERVABLES) == OBS_DIM == 206
+
+
+def test_observables_match_dm_control_on_random_states(humanoid):
+    rng = np.random.default_rng(0)
+    d = humanoid.env.physics.data.ptr  # the composer physics' own MjData
+    lo, hi = humanoid.joint_range.T
+    for _ in range(5):
+        qpos = d.qpos.copy()
+        qpos[:3] = [rng.normal(0, 0.3), rng.normal(0, 0.3), rng.uniform(0.2, 1.2)]
+        quat = rng.normal(size=4)
+        qpos[3:7] = quat / np.linalg.norm(quat)
+        qpos[humanoid.qpos_idx] = rng.uniform(lo, hi)
+        humanoid.set_state(d, qpos, rng.normal(0, 1, humanoid.model.nv), rng.uniform(-1, 1, ACT_DIM))
+        ours = humanoid.observables(d)
+        for name, dim in EMBEDDED_OBSERVABLES:
+            theirs = dm_control_observation(humanoid, "walker/" + name)
+            assert ours[name].shape == (dim,), name
+            np.testing.assert_allclose(ours[name], theirs, atol=1e-6, err_msg=name)
+        assert humanoid.gpt_observation(d).shape == (OBS_DIM,)
+
+
+def test_stepping_matches_composer_environment(humanoid):
+    env = humanoid.env
+    env.reset()
+    d = humanoid.new_data()
+    composer_data = env.physics.data.ptr
+    mujoco.mj_copyData(d, humanoid.model, composer_data)  # warm-start included
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        action = rng.uniform(-1, 1, ACT_DIM)
+        timestep = env.step(action)
+        humanoid.step(d, action)
+        np.testing.assert_array_equal(d.qpos, composer_data.qpos)
+        for name, _ in GPT_OBSERVABLES:
+            np.testing.assert_allclose(humanoid.observables(d)[name],
+                                       np.ravel(timestep.observation["walker/" + name]), atol=1e-6,
+                                       err_msg=name)
+
+
+def test_fall_detection(humanoid):
+    d = humanoid.new_data()
+    qpos = humanoid.env.physics.data.qpos.copy()
+    qpos[2] = 0.0  # at identity orientation the walker lies on its back; sink it onto the floor
+    humanoid.set_state(d, qpos)
+    assert humanoid.non_foot_ground_contact(d)
