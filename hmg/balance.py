@@ -1,0 +1,236 @@
+"""Statics of the standing humanoid: whole-body IK with flat planted feet, and the inverse-dynamics
+re-balance that makes the contacts carry the body's weight.
+
+Both are what make an arbitrary upper-body pattern quasi-statically feasible: the IK solves legs and
+root so that the soles stay flat on their footprints and the centre of mass stays over the support,
+and the re-balance tilts and lowers the whole body about a ground pivot by fractions of a millimetre
+until `mj_inverse` needs no force on the free joint (a 0.1 mm foot-height error changes the vertical
+contact force by ~200 N, so the IK alone is not precise enough for a feed-forward).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.optimize import least_squares
+
+from hmg.humanoid import Humanoid
+
+LEG_JOINTS = tuple(f"{s}{j}" for s in "lr" for j in
+                   ("femurrx", "femurry", "femurrz", "tibiarx", "footrx", "footrz", "toesrx"))
+UPRIGHT_QUAT = np.array([0.859, 1.0, 1.0, 0.859]) / np.linalg.norm([0.859, 1.0, 1.0, 0.859])
+STANCE_HALF_WIDTH = 0.10  # metres, foot centre to the body's sagittal plane
+# A-pose arms (left and right rz mirrored); everything else at zero unless a behaviour moves it.
+A_POSE = {"lhumerusrz": 1.0, "rhumerusrz": -1.0, "lradiusrx": 0.3, "rradiusrx": 0.3}
+_LEG_NOMINAL = {"femurrx": -0.05, "tibiarx": 0.1}
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Where a planted foot stands: sole centre (x, y), heading (rad) and sole height."""
+    x: float
+    y: float
+    yaw: float
+    z: float = 0.0
+
+
+class Statics:
+    """IK, centre of mass and inverse dynamics on a private MjData of the humanoid's model."""
+
+    def __init__(self, humanoid: Humanoid):
+        self.h = humanoid
+        self.m = humanoid.model
+        self.d = humanoid.new_data()
+        names = humanoid.joint_names
+        self.leg = np.array([names.index(j) for j in LEG_JOINTS])
+        self.leg_nominal = np.array([_LEG_NOMINAL.get(j[1:], 0.0) for j in LEG_JOINTS])
+        self.sole_points = {side: self._sole_geoms(side) for side in "lr"}
+
+    def _sole_geoms(self, side):
+        """(geom id, half length along the geom's axis, radius) of the foot's capsules and toe spheres."""
+        h, m = self.h, self.m
+        bodies = {h.body_names.index(f"{side}foot"), h.body_names.index(f"{side}toes")}
+        out = []
+        for g in range(m.ngeom):
+            if m.geom_bodyid[g] in bodies and m.geom_contype[g]:
+                half = m.geom_size[g, 1] if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0
+                out.append((g, half, m.geom_size[g, 0]))
+        return out
+
+    # -- kinematics -----------------------------------------------------------------------
+    def sole(self, side: str) -> np.ndarray:
+        """Lowest points of the sole's capsule ends and toe spheres, (n, 3), after kinematics."""
+        d, pts = self.d, []
+        for g, half, radius in self.sole_points[side]:
+            centre, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3)[:, 2]
+            ends = (centre,) if half == 0.0 else (centre - half * axis, centre + half * axis)
+            pts.extend(e - np.array([0.0, 0.0, radius]) for e in ends)
+        return np.array(pts)
+
+    def footprint(self, side: str) -> Footprint:
+        pts = self.sole(side)
+        axis = self.d.geom_xmat[self.sole_points[side][0][0]].reshape(3, 3)[:, 2]  # along the sole
+        axis = axis if axis[0] >= 0 else -axis  # heel to toe: forward when standing
+        yaw = np.arctan2(axis[1], axis[0])
+        centre = pts.mean(axis=0)
+        return Footprint(centre[0], centre[1], yaw, centre[2])
+
+    def kinematics(self, qpos: np.ndarray) -> None:
+        self.d.qpos[:] = qpos
+        mujoco.mj_kinematics(self.m, self.d)
+        mujoco.mj_comPos(self.m, self.d)
+
+    def com(self) -> np.ndarray:
+        return self.d.subtree_com[self.h.root_body].copy()
+
+    # -- IK -------------------------------------------------------------------------------
+    def _sole_jacobian(self, side: str) -> np.ndarray:
+        """d(sole points)/d(qvel), (n, 3, nv), matching `sole` point for point."""
+        m, d, jacs = self.m, self.d, []
+        for g, half, radius in self.sole_points[side]:
+            centre, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3)[:, 2]
+            ends = (centre,) if half == 0.0 else (centre - half * axis, centre + half * axis)
+            for e in ends:
+                jp = np.zeros((3, m.nv))
+                # The lowest point moves with the capsule end's centre (the offset stays vertical).
+                mujoco.mj_jac(m, d, jp, None, e, m.geom_bodyid[g])
+                jacs.append(jp)
+        return np.array(jacs)
+
+    def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs):
+        """Weighted residual (hard constraints x100, then soft preferences), its Jacobian over
+        `dofs`, and the largest hard-constraint error."""
+        m, h = self.m, self.h
+        self.kinematics(q)
+        rows, jac = [], []
+        for side, fp in feet.items():
+            pts, jp = self.sole(side), self._sole_jacobian(side)
+            rows.append(pts[:, 2] - fp.z)
+            jac.append(jp[:, 2])
+            now = self.footprint(side)
+            rows.append([now.x - fp.x, now.y - fp.y])
+            jac.append(jp[:, :2].mean(axis=0))
+            if not free_yaw:
+                jr = np.zeros((3, m.nv))
+                mujoco.mj_jacBody(m, self.d, None, jr, h.body_names.index(f"{side}foot"))
+                rows.append([0.1 * np.sin(now.yaw - fp.yaw)])
+                jac.append(0.1 * np.cos(now.yaw - fp.yaw) * jr[2:3])
+        jc = np.zeros((3, m.nv))
+        mujoco.mj_jacSubtreeCom(m, self.d, jc, h.root_body)
+        rows.append(self.com()[:2] - com_xy)
+        jac.append(jc[:2])
+        if pelvis_z is not None:
+            jp = np.zeros((3, m.nv))
+            mujoco.mj_jacBody(m, self.d, jp, None, h.root_body)
+            rows.append([self.d.xpos[h.root_body, 2] - pelvis_z])
+            jac.append(jp[2:3])
+        hard = np.concatenate([np.ravel(r) for r in rows])
+        # Soft: root near upright, legs near their nominal angles.
+        rel, rotvec = np.zeros(4), np.zeros(3)
+        mujoco.mju_negQuat(rel, upright)
+        mujoco.mju_mulQuat(rel, rel, q[3:7])
+        mujoco.mju_quat2Vel(rotvec, rel, 1.0)
+        soft = np.r_[0.3 * rotvec, 0.03 * (q[h.qpos_idx[self.leg]] - self.leg_nominal)]
+        J_soft = np.zeros((len(soft), len(dofs)))
+        J_soft[0:3, 3:6] = 0.3 * np.eye(3)
+        J_soft[3:, 6:] = 0.03 * np.eye(len(self.leg))
+        J = np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
+        return np.r_[100.0 * hard, soft], J, float(np.abs(hard).max())
+
+    def solve(self, qpos: np.ndarray, feet: dict[str, Footprint], com_xy: np.ndarray,
+              pelvis_z: float | None, upright: np.ndarray = UPRIGHT_QUAT,
+              free_yaw: bool = False, iterations: int = 100) -> tuple[np.ndarray, float]:
+        """Legs and root such that both soles lie flat on their footprints, the centre of mass is at
+        `com_xy` and the pelvis at `pelvis_z` (free if None); the upper body stays as in `qpos`.
+        With `free_yaw` the feet keep the heading that suits the leg joints' nominal angles.
+        Levenberg-Marquardt on analytic Jacobians. Returns the pose and the largest hard-constraint
+        error (metres)."""
+        m, h = self.m, self.h
+        dofs = np.r_[np.arange(6), h.dof_idx[self.leg]]
+        lo, hi = h.joint_range[self.leg].T
+        args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs)
+        q = qpos.copy()
+        r, J, err = self._ik_residual(q, *args)
+        damping = 1e-4
+        for _ in range(iterations):
+            if err < 1e-7:
+                break
+            g, H = J.T @ r, J.T @ J
+            step = -np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), g)
+            dq = np.zeros(m.nv)
+            dq[dofs] = step
+            trial = q.copy()
+            mujoco.mj_integratePos(m, trial, dq, 1.0)
+            trial[h.qpos_idx[self.leg]] = np.clip(trial[h.qpos_idx[self.leg]], lo, hi)
+            r2, J2, err2 = self._ik_residual(trial, *args)
+            if r2 @ r2 < r @ r:
+                q, r, J, err = trial, r2, J2, err2
+                damping = max(damping / 3.0, 1e-9)
+            else:
+                damping *= 4.0
+                if damping > 1e6:
+                    break
+        return q, err
+
+    # -- inverse dynamics -----------------------------------------------------------------
+    def inverse(self, qpos, qvel=None, qacc=None) -> np.ndarray:
+        """Generalised forces that produce qacc at (qpos, qvel) with the contacts active."""
+        d = self.d
+        d.qpos[:] = qpos
+        d.qvel[:] = 0.0 if qvel is None else qvel
+        d.qacc[:] = 0.0 if qacc is None else qacc
+        mujoco.mj_inverse(self.m, d)
+        return d.qfrc_inverse.copy()
+
+    def _tilted(self, qpos, p, pivot):
+        """The whole body rotated by (p[1], p[2]) about `pivot` and lowered by p[0]."""
+        q = qpos.copy()
+        rot = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(rot, np.array([1.0, 0.0, 0.0]), p[1])
+        roty = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(roty, np.array([0.0, 1.0, 0.0]), p[2])
+        mujoco.mju_mulQuat(rot, rot, roty)
+        offset = np.zeros(3)
+        mujoco.mju_rotVecQuat(offset, qpos[0:3] - pivot, rot)
+        q[0:3] = pivot + offset + np.array([0.0, 0.0, p[0]])
+        mujoco.mju_mulQuat(q[3:7], rot, qpos[3:7])
+        return q
+
+    def rebalance(self, qpos, qvel=None, qacc=None, x0=None) -> tuple[np.ndarray, np.ndarray]:
+        """Tilt and lower the body so that mj_inverse needs no vertical force and no roll/pitch
+        torque on the free joint: the contacts then carry the body. Returns (qpos, joint torques)."""
+        self.kinematics(qpos)
+        pivot = 0.5 * (self.sole("l").mean(axis=0) + self.sole("r").mean(axis=0))
+        pivot[2] = 0.0
+        root = self.h.root_body
+
+        def residual(p):
+            f = self.inverse(self._tilted(qpos, p, pivot), qvel, qacc)
+            torque = self.d.xmat[root].reshape(3, 3) @ f[3:6]  # the free joint's torque is body-frame
+            return [f[2] / 100.0, torque[0] / 10.0, torque[1] / 10.0, 0.3 * p[1], 0.3 * p[2]]
+
+        p = least_squares(residual, np.zeros(3) if x0 is None else x0, method="lm",
+                          x_scale=np.array([1e-4, 1e-3, 1e-3]), xtol=1e-12, ftol=1e-12).x
+        q = self._tilted(qpos, p, pivot)
+        tau = self.inverse(q, qvel, qacc)
+        return q, tau[self.h.dof_idx]
+
+    def servo_ctrl(self, qpos, joint_torque) -> np.ndarray:
+        """The activation at which the position servos exert `joint_torque` at pose `qpos`."""
+        h = self.h
+        q = qpos[h.qpos_idx]
+        return (joint_torque - h.bias0 + h.kp * q) / h.gain
+
+
+def a_pose(humanoid: Humanoid) -> np.ndarray:
+    """Arms in an A, upright root, legs at their nominal angles (the feet are not yet planted)."""
+    q = np.zeros(humanoid.model.nq)
+    q[2] = 1.143
+    q[3:7] = UPRIGHT_QUAT
+    names = humanoid.joint_names
+    for joint, value in A_POSE.items():
+        q[humanoid.qpos_idx[names.index(joint)]] = value
+    for j, value in zip(LEG_JOINTS, [_LEG_NOMINAL.get(j[1:], 0.0) for j in LEG_JOINTS]):
+        q[humanoid.qpos_idx[names.index(j)]] = value
+    return q

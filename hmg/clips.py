@@ -1,0 +1,293 @@
+"""Synthetic reference behaviours for the CMU humanoid, written as dm_control mocap clips.
+
+A behaviour is a few sinusoidal channels on upper-body joints (and on pelvis height and the centre
+of mass), drawn from a seed. Legs and root are never specified: whole-body IK solves them so that
+both soles stay flat on their footprints and the centre of mass stays over the support, which
+makes every behaviour quasi-statically feasible. Clips are named in MoCapAct's style
+(`SYN_wave_003`), their snippets `<clip>-<start>-<end>` (frames, end inclusive).
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import h5py
+import mujoco
+import numpy as np
+
+from hmg.balance import Statics
+from hmg.humanoid import Humanoid
+from hmg.layout import CONTROL_TIMESTEP
+
+FAMILIES = ("stand", "wave", "arm_swing", "arms_raise", "reach", "head", "twist", "side_bend",
+            "fwd_bend", "squat", "weight_shift", "sway", "combo")
+BLEND_SECONDS = 1.0    # channels fade in with a raised cosine, so every clip starts standing
+KEYFRAME_EVERY = 3     # IK every 0.09 s, poses linearly interpolated in between
+SNIPPET_MAX = 210      # MoCapAct's snippets: at most 210 frames, overlapping by 33
+SNIPPET_OVERLAP = 33
+SPINE = ("lowerback", "upperback", "thorax")
+NECK = ("lowerneck", "upperneck", "head")
+
+
+@dataclass(frozen=True)
+class Channel:
+    """joint(t) = base + bias + amp * sin(2π freq t + phase), blended in over the first second."""
+    joint: str
+    amp: float
+    freq: float
+    phase: float
+    bias: float = 0.0
+
+
+@dataclass(frozen=True)
+class Behaviour:
+    name: str
+    family: str
+    seed: int
+    duration: float                       # seconds
+    channels: tuple[Channel, ...] = ()
+    squat: tuple[float, float] = (0.0, 0.0)         # pelvis drop amplitude (m), frequency (Hz)
+    com: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # x amp, y amp (m), freq, phase
+    scale: float = 1.0                    # shrunk by resampling when the clean rollout falls
+
+    @property
+    def n_frames(self) -> int:
+        return int(round(self.duration / CONTROL_TIMESTEP)) + 1
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @staticmethod
+    def from_json(text: str) -> "Behaviour":
+        d = json.loads(text)
+        d["channels"] = tuple(Channel(**c) for c in d["channels"])
+        d["squat"], d["com"] = tuple(d["squat"]), tuple(d["com"])
+        return Behaviour(**d)
+
+
+def _mirror(joint: str) -> float:
+    """Right-side ry/rz joints are mirrored (sign -1); rx is not."""
+    return -1.0 if joint.startswith("r") and joint[-2:] in ("ry", "rz") else 1.0
+
+
+def _arm_pair(rng, side_choice: bool) -> tuple[str, ...]:
+    return ("l", "r") if not side_choice else (rng.choice(["l", "r"]),)
+
+
+def _family_channels(family: str, rng: np.random.Generator, amp: float = 1.0) -> dict:
+    """Channels and global targets of one family, amplitudes scaled by `amp`."""
+    U = rng.uniform
+    ch, out = [], {}
+    ph = lambda: U(0, 2 * np.pi)  # noqa: E731
+    if family == "stand":
+        f = U(0.1, 0.4)
+        ch += [Channel(f"{s}humerusrx", amp * U(0, 0.1), f, ph()) for s in "lr"]
+    elif family == "wave":
+        s = rng.choice(["l", "r"])
+        sign, f = _mirror(f"{s}humerusrz"), U(0.8, 2.0)
+        ch += [Channel(f"{s}humerusrz", 0.0, f, 0.0, bias=-sign * amp * U(1.2, 2.0)),
+               Channel(f"{s}radiusrx", amp * U(0.3, 0.6), f, ph(), bias=amp * U(0.5, 1.2) - 0.3),
+               Channel(f"{s}humerusry", sign * amp * U(0.1, 0.4), f, ph())]
+    elif family == "arm_swing":
+        a, f, p = amp * U(0.2, 0.6), U(0.5, 1.2), ph()
+        ch += [Channel("lhumerusrx", a, f, p), Channel("rhumerusrx", a, f, p + np.pi)]
+    elif family == "arms_raise":
+        a, f, p = amp * U(0.3, 0.9), U(0.2, 0.6), ph()
+        offset = 0.0 if rng.random() < 0.5 else np.pi
+        ch += [Channel("lhumerusrz", a, f, p, bias=-a), Channel("rhumerusrz", -a, f, p + offset, bias=a)]
+    elif family == "reach":
+        f = U(0.2, 0.5)
+        for s in _arm_pair(rng, rng.random() < 0.5):
+            a, p = amp * U(0.3, 0.5), ph()
+            ch += [Channel(f"{s}humerusrx", a, f, p, bias=-a),
+                   Channel(f"{s}radiusrx", amp * U(0.1, 0.3), f, p + np.pi)]
+    elif family == "head":
+        joints = [f"{n}r{a}" for n in NECK for a in "xyz"]
+        for j in rng.choice(joints, size=5, replace=False):
+            ch.append(Channel(str(j), amp * U(0.05, 0.35) / 3, U(0.2, 1.0), ph()))
+    elif family == "twist":
+        f, p = U(0.15, 0.6), ph()
+        ch += [Channel(f"{j}ry", amp * U(0.05, 0.2), f, p) for j in SPINE]
+    elif family == "side_bend":
+        f, p = U(0.15, 0.5), ph()
+        ch += [Channel(f"{j}rz", amp * U(0.02, 0.06), f, p) for j in SPINE]
+    elif family == "fwd_bend":
+        f, p = U(0.1, 0.3), ph()
+        for j in SPINE:
+            a = amp * U(0.03, 0.1)
+            ch.append(Channel(f"{j}rx", a, f, p, bias=a))
+    elif family == "squat":
+        out["squat"] = (amp * U(0.03, 0.10), U(0.2, 0.45))
+    elif family == "weight_shift":
+        out["com"] = (0.0, amp * U(0.01, 0.04), U(0.15, 0.4), ph())
+    elif family == "sway":
+        out["com"] = (amp * U(0.005, 0.02), amp * U(0.0, 0.02), U(0.15, 0.4), ph())
+    else:
+        raise ValueError(f"unknown behaviour family {family!r}; expected one of {FAMILIES}")
+    out["channels"] = tuple(ch)
+    return out
+
+
+def sample_behaviour(family: str, index: int, seed: int, duration: float, scale: float = 1.0) -> Behaviour:
+    """Behaviour number `index` of `family`, drawn from `seed` (same arguments, same behaviour)."""
+    rng = np.random.default_rng([seed, FAMILIES.index(family) if family in FAMILIES else 99, index])
+    name = f"SYN_{family}_{index:03d}"
+    if family == "combo":
+        parts = rng.choice([f for f in FAMILIES if f not in ("stand", "combo")],
+                           size=int(rng.integers(2, 4)), replace=False)
+        merged: dict = {"channels": ()}
+        for part in parts:
+            spec = _family_channels(str(part), rng, 0.6 * scale)
+            merged["channels"] += spec.pop("channels")
+            merged.update(spec)
+        # Two parts may drive the same joint: keep the first.
+        seen, channels = set(), []
+        for c in merged.pop("channels"):
+            if c.joint not in seen:
+                seen.add(c.joint)
+                channels.append(c)
+        return Behaviour(name, family, seed, duration, tuple(channels), scale=scale, **merged)
+    return Behaviour(name, family, seed, duration, scale=scale, **_family_channels(family, rng, scale))
+
+
+def shrink(behaviour: Behaviour, factor: float = 0.7) -> Behaviour:
+    """The same behaviour with every amplitude (and bias) scaled by `factor`."""
+    channels = tuple(replace(c, amp=c.amp * factor, bias=c.bias * factor) for c in behaviour.channels)
+    squat = (behaviour.squat[0] * factor, behaviour.squat[1])
+    com = (behaviour.com[0] * factor, behaviour.com[1] * factor, *behaviour.com[2:])
+    return replace(behaviour, channels=channels, squat=squat, com=com, scale=behaviour.scale * factor)
+
+
+# -- from a behaviour to a physically balanced pose sequence ----------------------------------
+def blend(t: np.ndarray) -> np.ndarray:
+    return 0.5 - 0.5 * np.cos(np.pi * np.clip(t / BLEND_SECONDS, 0.0, 1.0))
+
+
+def targets(humanoid: Humanoid, standing_qpos: np.ndarray, behaviour: Behaviour):
+    """Per-frame joint angles of the driven joints, pelvis height and CoM offset."""
+    t = np.arange(behaviour.n_frames) * CONTROL_TIMESTEP
+    w = blend(t)
+    joints = np.tile(standing_qpos[humanoid.qpos_idx], (len(t), 1))
+    for c in behaviour.channels:
+        i = humanoid.joint_names.index(c.joint)
+        joints[:, i] += w * (c.bias + c.amp * np.sin(2 * np.pi * c.freq * t + c.phase))
+    lo, hi = humanoid.joint_range.T
+    joints = np.clip(joints, lo + 1e-3, hi - 1e-3)
+    dz, fz = behaviour.squat
+    pelvis = standing_qpos[2] - w * dz * 0.5 * (1 - np.cos(2 * np.pi * fz * t))
+    ax, ay, fc, pc = behaviour.com
+    com = w[:, None] * np.stack([ax * np.sin(2 * np.pi * fc * t + pc),
+                                 ay * np.sin(2 * np.pi * fc * t + pc)], axis=1)
+    return joints, pelvis, com
+
+
+def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behaviour) -> np.ndarray:
+    """qpos per frame: IK at keyframes (warm-started), linear interpolation in between."""
+    joints, pelvis, com = targets(humanoid, standing.qpos, behaviour)
+    statics.kinematics(standing.qpos)
+    com0 = statics.com()[:2]
+    n = behaviour.n_frames
+    keys = sorted(set(range(0, n, KEYFRAME_EVERY)) | {n - 1})
+    q = standing.qpos.copy()
+    key_poses = []
+    for k in keys:
+        q = q.copy()
+        q[humanoid.qpos_idx] = joints[k]
+        q, err = statics.solve(q, standing.feet, com0 + com[k], pelvis[k])
+        if err > 2e-3:
+            raise RuntimeError(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
+        key_poses.append(q)
+    key_poses = np.array(key_poses)
+    out = np.empty((n, humanoid.model.nq))
+    for a, b, qa, qb in zip(keys[:-1], keys[1:], key_poses[:-1], key_poses[1:]):
+        for k in range(a, b + 1):
+            s = (k - a) / (b - a)
+            out[k] = (1 - s) * qa + s * qb
+            out[k, 3:7] /= np.linalg.norm(out[k, 3:7])
+    return out
+
+
+# -- clip files -------------------------------------------------------------------------------
+def snippet_bounds(n_frames: int) -> list[tuple[int, int]]:
+    """MoCapAct-style snippets (first, last frame inclusive) covering a clip of n_frames."""
+    bounds, start = [], 0
+    while True:
+        end = min(start + SNIPPET_MAX, n_frames - 1)
+        bounds.append((start, end))
+        if end == n_frames - 1:
+            return bounds
+        start = end - SNIPPET_OVERLAP
+
+
+def snippet_name(clip: str, start: int, end: int) -> str:
+    return f"{clip}-{start}-{end}"
+
+
+def mocap_features(humanoid: Humanoid, qpos: np.ndarray, qvel: np.ndarray) -> dict[str, np.ndarray]:
+    """dm_control's walker features per frame (what a CMU-2020 mocap file stores), (N, dim) each."""
+    from dm_control.locomotion.tasks.reference_pose import utils
+
+    physics, walker = humanoid.env.physics, humanoid.walker
+    frames = []
+    for q, v in zip(qpos, qvel):
+        physics.data.qpos[:] = q
+        physics.data.qvel[:] = v
+        physics.forward()
+        frames.append({k: np.ravel(x) for k, x in utils.get_features(physics, walker).items()})
+    return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
+
+
+def write_mocap_file(path: str | os.PathLike, clips: dict[str, dict[str, np.ndarray]],
+                     attrs: dict[str, dict[str, str]] | None = None) -> None:
+    """dm_control's mocap trajectory HDF5 for the 2020 walker: one group per clip, datasets
+    (dim, N) under `walkers/walker_0`. Written to a temporary name, then renamed."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for clip, feats in clips.items():
+            g = f.create_group(clip)
+            n = len(feats["position"])
+            g.attrs["dt"] = CONTROL_TIMESTEP
+            g.attrs["num_steps"] = n
+            for k, v in (attrs or {}).get(clip, {}).items():
+                g.attrs[k] = v
+            w = g.create_group("walkers/walker_0")
+            w.create_group("scaling")
+            w.create_group("markers")
+            g.create_group("props")
+            for key, value in feats.items():
+                w.create_dataset(key, data=np.asarray(value, dtype=np.float64).T)
+    os.replace(tmp, path)
+
+
+def write_splits(directory: str | os.PathLike, train: list[str], val: list[str]) -> None:
+    """MoCapAct's `clip_splits/` files: one clip id per line."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    for name, clips in (("train_clips.txt", train), ("val_clips.txt", val)):
+        tmp = d / (name + ".tmp")
+        tmp.write_text("\n".join(clips) + "\n")
+        os.replace(tmp, d / name)
+
+
+@dataclass
+class Catalogue:
+    """Which behaviours make a dataset: families × count, split by behaviour."""
+    families: tuple[str, ...] = FAMILIES
+    train_per_family: int = 4
+    val_per_family: int = 1
+    duration: tuple[float, float] = (6.0, 10.0)
+    seed: int = 0
+    behaviours: list[Behaviour] = field(default_factory=list)
+
+    def draw(self) -> tuple[list[Behaviour], list[Behaviour]]:
+        rng = np.random.default_rng(self.seed)
+        train, val = [], []
+        for fam in self.families:
+            for i in range(self.train_per_family + self.val_per_family):
+                dur = float(np.round(rng.uniform(*self.duration), 2))
+                b = sample_behaviour(fam, i, self.seed, dur)
+                (train if i < self.train_per_family else val).append(b)
+        return train, val
