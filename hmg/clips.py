@@ -31,6 +31,10 @@ SPINE = ("lowerback", "upperback", "thorax")
 NECK = ("lowerneck", "upperneck", "head")
 
 
+class InfeasibleBehaviour(RuntimeError):
+    """The IK cannot keep both feet planted and the centre of mass on target."""
+
+
 @dataclass(frozen=True)
 class Channel:
     """joint(t) = base + bias + amp * sin(2π freq t + phase), blended in over the first second."""
@@ -121,9 +125,9 @@ def _family_channels(family: str, rng: np.random.Generator, amp: float = 1.0) ->
     elif family == "squat":
         out["squat"] = (amp * U(0.03, 0.10), U(0.2, 0.45))
     elif family == "weight_shift":
-        out["com"] = (0.0, amp * U(0.01, 0.04), U(0.15, 0.4), ph())
+        out["com"] = (0.0, amp * U(0.01, 0.025), U(0.15, 0.4), ph())  # 4 cm falls under noise
     elif family == "sway":
-        out["com"] = (amp * U(0.005, 0.02), amp * U(0.0, 0.02), U(0.15, 0.4), ph())
+        out["com"] = (amp * U(0.005, 0.02), amp * U(0.0, 0.015), U(0.15, 0.4), ph())
     else:
         raise ValueError(f"unknown behaviour family {family!r}; expected one of {FAMILIES}")
     out["channels"] = tuple(ch)
@@ -197,7 +201,7 @@ def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behav
         q[humanoid.qpos_idx] = joints[k]
         q, err = statics.solve(q, standing.feet, com0 + com[k], pelvis[k])
         if err > 2e-3:
-            raise RuntimeError(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
+            raise InfeasibleBehaviour(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
         key_poses.append(q)
     key_poses = np.array(key_poses)
     out = np.empty((n, humanoid.model.nq))

@@ -82,6 +82,8 @@ class Humanoid:
         self.head_body = physics.bind(walker.head).element_id
         self.end_effector_bodies = np.array([physics.bind(b).element_id for b in walker.end_effectors])
         self.body_names = tuple(m.body(i).name.split("/")[-1] for i in range(m.nbody))
+        # The 31 bodies that dm_control's tracking tasks compare with the reference (all but root).
+        self.tracking_bodies = np.array([physics.bind(b).element_id for b in walker.mocap_tracking_bodies])
 
         def sensor_cols(sensors):
             bound = physics.bind(sensors)
@@ -143,6 +145,12 @@ class Humanoid:
         other = np.where(floor1, g2, np.where(floor2, g1, -1))
         other = other[other >= 0]
         return bool(np.any(~np.isin(other, self.foot_geoms)))
+
+    def termination_error(self, data: mujoco.MjData, ref_joints: np.ndarray, ref_bodies: np.ndarray) -> float:
+        """dm_control's tracking error: 0.5 mean |body position error| + 0.5 mean |joint error|."""
+        bodies = np.mean(np.abs(data.xpos[self.tracking_bodies] - ref_bodies))
+        joints = np.mean(np.abs(data.qpos[self.qpos_idx] - ref_joints))
+        return float(0.5 * bodies + 0.5 * joints)
 
     # -- observables -----------------------------------------------------------------------
     def observables(self, data: mujoco.MjData) -> dict[str, np.ndarray]:

@@ -1,0 +1,312 @@
+"""Expert rollouts into MoCapAct's layout: the embedded Small and Large datasets.
+
+For each behaviour (one clip): build the expert's reference (IK, inverse dynamics) and the dm_control
+mocap clip; resample it smaller if its clean rollout falls; then roll the expert out with executed
+action clip(label + N(0, σ²)) and the clean label stored as `mean_actions`, S start-rollouts then R
+random-start (RSI) rollouts per snippet, as MoCapAct did with its clip experts. Episodes end at the
+snippet end or when dm_control's tracking error exceeds 0.3 (`early_termination`).
+
+Work is spread over processes by clip; every random draw is seeded by (seed, clip, set, snippet,
+episode), so the files do not depend on the number of processes. A clip whose files exist is skipped,
+so a killed collection resumes where it stopped; every file is written under a temporary name first.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import h5py
+import mujoco
+import numpy as np
+from tqdm.auto import tqdm
+
+from hmg import clips as C
+from hmg.balance import Statics
+from hmg.config import DataConfig, load_params
+from hmg.expert import Reference, Standing, TrackingExpert, build_standing, fallen, feedforward
+from hmg.h5layout import write_clip_file, write_dataset_metrics
+from hmg.humanoid import Humanoid
+from hmg.layout import CONTROL_TIMESTEP, EMBEDDED_OBSERVABLES
+from hmg.paths import RunPaths
+
+log = logging.getLogger("hmg.collect")
+TERMINATION_ERROR = 0.3
+REF_LOOKAHEAD = 5        # MoCapAct episodes stop 5 frames before the snippet end (future reference)
+RSI_MIN_STEPS = 30
+QUALITY_SECONDS = 10.0
+MAX_RESAMPLES = 4
+SETS = ("small", "large")
+GENERATING_MODULES = ("layout", "humanoid", "balance", "clips", "expert", "collect", "h5layout")
+
+
+@dataclass
+class Tracked:
+    """A behaviour ready to be tracked: its expert and the reference that the error is measured on."""
+    behaviour: C.Behaviour
+    expert: TrackingExpert
+    ref_joints: np.ndarray   # (N, 56)
+    ref_bodies: np.ndarray   # (N, 31, 3)
+    resamples: int
+
+
+def _rng(seed: int, clip: str, *ids: int) -> np.random.Generator:
+    return np.random.default_rng([seed, zlib.crc32(clip.encode()), *ids])
+
+
+def run_episode(h: Humanoid, tracked: Tracked, start: int, n_steps: int, noise: float,
+                rng: np.random.Generator, data=None, stop_on_error: bool = True) -> dict:
+    """One expert rollout from the reference state at frame `start`; arrays as the layout stores them."""
+    data = h.new_data() if data is None else data
+    ex = tracked.expert
+    ex.reset(data, start)
+    obs, actions, labels = [h.proprioceptive(data)], [], []
+    early, survived = False, n_steps
+    last = len(tracked.ref_joints) - 1
+    for t in range(n_steps):
+        k = start + t
+        label = ex.label(data, k)
+        action = np.clip(label + noise * rng.standard_normal(label.shape), -1.0, 1.0)
+        h.step(data, action)
+        obs.append(h.proprioceptive(data))
+        actions.append(action)
+        labels.append(label)
+        f = min(k + 1, last)
+        if stop_on_error and h.termination_error(data, tracked.ref_joints[f], tracked.ref_bodies[f]) > TERMINATION_ERROR:
+            early = True
+            break
+        if not stop_on_error and fallen(h, data):
+            survived = t + 1
+            break
+    return {"proprioceptive": np.array(obs, dtype=np.float32),
+            "actions": np.array(actions, dtype=np.float32),
+            "mean_actions": np.array(labels, dtype=np.float32),
+            "early_termination": early,
+            "norm_episode_length": float(len(actions) / n_steps),
+            "survived_steps": survived}
+
+
+def track(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Behaviour,
+          reference: Reference | None = None) -> Tracked:
+    if reference is None:
+        poses = C.solve_poses(h, statics, standing, behaviour)
+        reference = feedforward(h, statics, poses, CONTROL_TIMESTEP)
+    joints, bodies = [], []
+    for q in reference.qpos:
+        statics.kinematics(q)
+        joints.append(q[h.qpos_idx])
+        bodies.append(statics.d.xpos[h.tracking_bodies].copy())
+    return Tracked(behaviour, TrackingExpert(h, standing, reference), np.array(joints), np.array(bodies), 0)
+
+
+def clean_rollout_survives(h: Humanoid, tracked: Tracked) -> bool:
+    n = tracked.behaviour.n_frames - 1
+    ep = run_episode(h, tracked, 0, n, 0.0, np.random.default_rng(0), stop_on_error=False)
+    return ep["survived_steps"] == n
+
+
+def prepare(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Behaviour,
+            clips_dir: Path) -> Tracked:
+    """The tracked behaviour, from its saved reference if there is one, else built and saved with its
+    dm_control mocap clip. A behaviour whose clean rollout falls is shrunk by 0.7 and rebuilt."""
+    saved = clips_dir / f"{behaviour.name}.expert.npz"
+    if saved.exists():
+        z = np.load(saved)
+        ref = Reference(z["qpos"], z["qvel"], z["act"], z["ctrl"])
+        tracked = track(h, statics, standing, C.Behaviour.from_json(str(z["behaviour"])), ref)
+        tracked.resamples = int(z["resamples"])
+        return tracked
+    resamples = 0
+    while True:
+        try:
+            tracked = track(h, statics, standing, behaviour)
+            why = None if clean_rollout_survives(h, tracked) else "clean expert rollout falls"
+        except C.InfeasibleBehaviour as e:
+            why = str(e)
+        if why is None:
+            break
+        if resamples == MAX_RESAMPLES:
+            raise C.InfeasibleBehaviour(f"{behaviour.name}: still infeasible after {resamples} resamples ({why})")
+        resamples += 1
+        log.warning("%s: %s; resampling at %.2f x amplitude", behaviour.name, why, behaviour.scale * 0.7)
+        behaviour = C.shrink(behaviour)
+    tracked.resamples = resamples
+    ref = tracked.expert.ref
+    C.write_mocap_file(clips_dir / f"{behaviour.name}.h5", {behaviour.name: C.mocap_features(h, ref.qpos, ref.qvel)},
+                       attrs={behaviour.name: {"behaviour": behaviour.to_json()}})
+    tmp = clips_dir / f"{behaviour.name}.expert.tmp.npz"
+    np.savez(tmp, qpos=ref.qpos, qvel=ref.qvel, act=ref.act, ctrl=ref.ctrl,
+             behaviour=behaviour.to_json(), resamples=resamples)
+    os.replace(tmp, saved)
+    return tracked
+
+
+def collect_set(h: Humanoid, tracked: Tracked, n_rollouts: int, noise: float, seed: int, set_id: int) -> dict:
+    """Snippet name → S start-rollouts then R RSI-rollouts (S = R = n_rollouts)."""
+    name, data = tracked.behaviour.name, h.new_data()
+    snippets = {}
+    for si, (s, e) in enumerate(C.snippet_bounds(tracked.behaviour.n_frames)):
+        min_steps = max(min(RSI_MIN_STEPS, e - s - REF_LOOKAHEAD) - 1, 0)
+        episodes = []
+        for i in range(2 * n_rollouts):
+            rng = _rng(seed, name, set_id, si, i)
+            start = s if i < n_rollouts else int(rng.integers(s, max(e - REF_LOOKAHEAD - min_steps, s + 1)))
+            ep = run_episode(h, tracked, start, max(e - REF_LOOKAHEAD - start, 1), noise, rng, data)
+            ep.pop("survived_steps")
+            episodes.append(ep)
+        snippets[C.snippet_name(name, s, e)] = episodes
+    return snippets
+
+
+def quality(h: Humanoid, tracked: Tracked, n_noisy: int, noise: float, seed: int) -> dict:
+    """Clean and noisy 10-s rollouts from the clip start (the reference holds its last frame after
+    the clip ends); how much of the label is feedback, i.e. depends on the state."""
+    n = int(round(QUALITY_SECONDS / CONTROL_TIMESTEP))
+    data = h.new_data()
+    clean = run_episode(h, tracked, 0, n, 0.0, np.random.default_rng(0), data, stop_on_error=False)
+    noisy = [run_episode(h, tracked, 0, n, noise, _rng(seed, tracked.behaviour.name, 9, i), data, stop_on_error=False)
+             for i in range(n_noisy)]
+    ff = tracked.expert.ref.ctrl
+    feedback = np.concatenate([np.abs(ep["mean_actions"] - ff[np.minimum(np.arange(len(ep["mean_actions"])), len(ff) - 1)]).ravel()
+                               for ep in noisy])
+    common = min(len(ep["mean_actions"]) for ep in noisy)
+    spread = np.std(np.stack([ep["mean_actions"][:common] for ep in noisy]), axis=0).mean() if n_noisy > 1 else np.nan
+    return {"clip": tracked.behaviour.name, "family": tracked.behaviour.family,
+            "resamples": tracked.resamples, "scale": tracked.behaviour.scale,
+            "clean_survived": clean["survived_steps"] == n,
+            "noisy_survived": sum(ep["survived_steps"] == n for ep in noisy), "noisy_rollouts": n_noisy,
+            "noisy_mean_survival_s": float(np.mean([ep["survived_steps"] for ep in noisy]) * CONTROL_TIMESTEP),
+            "feedback_mean_abs": float(feedback.mean()),
+            "feedforward_variation": float(np.abs(ff - ff[0]).mean()),
+            "label_spread_across_rollouts": float(spread)}
+
+
+# -- processes over clips -----------------------------------------------------------------------
+_worker: dict = {}
+
+
+def _init_worker(standing: Standing) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    h = Humanoid()
+    _worker.update(h=h, statics=Statics(h), standing=standing)
+
+
+def _clip_job(job: tuple[C.Behaviour, DataConfig, RunPaths]) -> dict:
+    behaviour, cfg, paths = job
+    h, statics, standing = _worker["h"], _worker["statics"], _worker["standing"]
+    tracked = prepare(h, statics, standing, behaviour, paths.clips)
+    name = tracked.behaviour.name
+    for set_id, (set_name, n) in enumerate(zip(SETS, (cfg.small_rollouts, cfg.large_rollouts))):
+        out = paths.dataset(set_name) / f"{name}.hdf5"
+        if not out.exists():
+            snippets = collect_set(h, tracked, n, cfg.noise, cfg.seed, set_id)
+            write_clip_file(out, snippets, EMBEDDED_OBSERVABLES, n, n)
+    row_file = paths.clips / f"{name}.quality.json"
+    if row_file.exists():
+        return json.loads(row_file.read_text())
+    row = quality(h, tracked, cfg.quality_rollouts, cfg.noise, cfg.seed)
+    tmp = row_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(row))
+    os.replace(tmp, row_file)
+    return row
+
+
+def fingerprint(cfg: DataConfig) -> str:
+    """What the dataset depends on: its parameters (not the process count) and the generating code."""
+    settings = {k: v for k, v in asdict(cfg).items() if k != "workers"}
+    h = hashlib.sha1(json.dumps([settings, mujoco.__version__], sort_keys=True).encode())
+    for module in GENERATING_MODULES:
+        h.update((Path(__file__).parent / f"{module}.py").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _start_or_resume(cfg: DataConfig, paths: RunPaths) -> None:
+    """Resume a collection of the same fingerprint; discard outputs made with other settings or code."""
+    stamp = paths.root / "DATA_FINGERPRINT"
+    key = fingerprint(cfg)
+    if stamp.exists() and stamp.read_text().strip() != key:
+        log.warning("%s: parameters or code changed since the last collection; rebuilding", paths.root)
+        for d in (paths.clips, paths.data):
+            shutil.rmtree(d, ignore_errors=True)
+    for d in (paths.clips, *(paths.dataset(s) for s in SETS)):
+        d.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(key + "\n")
+
+
+def collect(cfg: DataConfig, paths: RunPaths, progress: bool = True) -> list[dict]:
+    """Build the embedded Small and Large sets; returns one expert-quality row per clip."""
+    train, val = C.Catalogue(cfg.families, cfg.train_per_family, cfg.val_per_family, cfg.duration, cfg.seed).draw()
+    _start_or_resume(cfg, paths)
+    h = Humanoid()
+    standing = build_standing(h, cache_dir=paths.clips)
+    jobs = [(b, cfg, paths) for b in train + val]
+    ctx = mp.get_context("fork")
+    with ctx.Pool(max(1, cfg.workers), initializer=_init_worker, initargs=(standing,)) as pool:
+        rows = list(tqdm(pool.imap(_clip_job, jobs), total=len(jobs), desc="clips", disable=not progress))
+    for s in SETS:
+        C.write_splits(paths.dataset(s) / "clip_splits", [b.name for b in train], [b.name for b in val])
+        write_dataset_metrics(paths.dataset(s))
+    merge_mocap(paths.clips, [r["clip"] for r in rows])
+    return rows
+
+
+def merge_mocap(clips_dir: Path, names: list[str]) -> Path:
+    """All clips in one dm_control mocap file, as `MultiClipMocapTracking` takes them."""
+    out = clips_dir / "mocap.h5"
+    tmp = clips_dir / "mocap.h5.tmp"
+    with h5py.File(tmp, "w") as f:
+        for name in names:
+            with h5py.File(clips_dir / f"{name}.h5", "r") as g:
+                g.copy(name, f)
+    os.replace(tmp, out)
+    return out
+
+
+def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths) -> None:
+    """Paper scale: point runs/<scale>/data/{small,large} at the real MoCapAct rollout directories."""
+    from hmg.data import clip_files  # noqa: PLC0415
+
+    paths.data.mkdir(parents=True, exist_ok=True)
+    for s in SETS:
+        source = Path(mocapact_dir).expanduser().resolve() / s
+        clip_files(source)  # a clear error if it is missing or holds no clip file
+        link = paths.dataset(s)
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        link.symlink_to(source, target_is_directory=True)
+        print(f"{link} -> {source}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="Build the embedded expert dataset of a scale.")
+    p.add_argument("scale", help="smoke, default, or a params YAML file")
+    p.add_argument("--runs", default=None, help="root of the run directories (default: runs/)")
+    p.add_argument("--mocapact-dir", default=None, help="real MoCapAct data (overrides data.mocapact_dir)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    params = load_params(args.scale)
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    mocapact_dir = args.mocapact_dir or params.data.mocapact_dir
+    if mocapact_dir:
+        link_mocapact(mocapact_dir, paths)
+        return 0
+    if params.scale == "paper":
+        p.error("the paper scale reads the real MoCapAct data: give --mocapact-dir DIR (make data "
+                "SCALE=paper MOCAPACT=DIR) with DIR/small and DIR/large")
+    rows = collect(params.data, paths)
+    from hmg.report import expert_quality_table  # noqa: PLC0415 (pandas only when reporting)
+    expert_quality_table(rows, paths.figures, params)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""Where every artefact of a scale lives: one place, so notebooks, Make and tests agree."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PARAMS = ROOT / "params"
+FIGURES = ROOT / "figures"
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    scale: str
+    root: Path
+
+    @staticmethod
+    def for_scale(scale: str, runs: str | os.PathLike | None = None) -> "RunPaths":
+        base = Path(runs) if runs is not None else Path(os.environ.get("HMG_RUNS", ROOT / "runs"))
+        return RunPaths(scale, base / scale)
+
+    @property
+    def clips(self) -> Path:
+        """Reference behaviours: dm_control mocap files and the expert's tracking references."""
+        return self.root / "clips"
+
+    @property
+    def data(self) -> Path:
+        return self.root / "data"
+
+    def dataset(self, name: str) -> Path:
+        """A MoCapAct-layout rollout directory (`small` or `large`)."""
+        return self.data / name
+
+    @property
+    def cache(self) -> Path:
+        return self.root / "cache"
+
+    @property
+    def figures(self) -> Path:
+        """The default scale's figures are the committed ones; other scales keep their own."""
+        return FIGURES if self.scale == "default" else self.root / "figures"
