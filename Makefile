@@ -30,8 +30,10 @@ $(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(SOURCES)
 	$(PY) -m hmg.collect $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
 	touch $@
 
+# Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading.
 bench: $(ENV)
-	$(PY) -m hmg.bench
+	$(MAKE) data SCALE=smoke
+	$(PY) -m hmg.bench --data runs/smoke/data/large
 
 # Regenerate environment.lock from requirements.in (pip-tools in a throw-away environment).
 lock:

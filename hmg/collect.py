@@ -33,7 +33,7 @@ from hmg import clips as C
 from hmg.balance import Statics
 from hmg.config import DataConfig, load_params
 from hmg.expert import Reference, Standing, TrackingExpert, build_standing, fallen, feedforward
-from hmg.h5layout import write_clip_file, write_dataset_metrics
+from hmg.h5layout import DataError, write_clip_file, write_dataset_metrics
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP, EMBEDDED_OBSERVABLES
 from hmg.paths import RunPaths
@@ -297,7 +297,11 @@ def main(argv: list[str] | None = None) -> int:
     paths = RunPaths.for_scale(params.scale, args.runs)
     mocapact_dir = args.mocapact_dir or params.data.mocapact_dir
     if mocapact_dir:
-        link_mocapact(mocapact_dir, paths)
+        try:
+            link_mocapact(mocapact_dir, paths)
+        except DataError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         return 0
     if params.scale == "paper":
         p.error("the paper scale reads the real MoCapAct data: give --mocapact-dir DIR (make data "

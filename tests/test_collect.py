@@ -1,0 +1,110 @@
+"""A tiny real collection through the real entry point: layout, labels, determinism, resume."""
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from hmg import collect
+from hmg.config import DataConfig
+from hmg.data import describe, read_episode, read_split
+from hmg.paths import RunPaths
+
+CFG = DataConfig(families=("stand", "wave"), train_per_family=1, val_per_family=1, duration=(2.0, 2.5),
+                 small_rollouts=1, large_rollouts=2, quality_rollouts=1, workers=2)
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    paths = RunPaths("smoke", tmp_path_factory.mktemp("runs") / "smoke")
+    rows = collect.collect(CFG, paths, progress=False)
+    return paths, rows
+
+
+def h5_contents(directory):
+    out = {}
+    for path in sorted(directory.glob("*.hdf5")):
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda k, v: out.__setitem__(f"{path.name}/{k}", v[()]) if isinstance(v, h5py.Dataset) else None)
+    return out
+
+
+def test_layout_counts_and_labels(collected):
+    paths, rows = collected
+    assert len(rows) == 4
+    small, large = describe(paths.dataset("small")), describe(paths.dataset("large"))
+    assert [c.clip_id for c in small] == [c.clip_id for c in large]
+    for c in large:
+        for s in c.snippets:
+            assert (s.n_start, s.n_rsi) == (2, 2)
+    assert read_split(paths.dataset("large"), "val") == ["SYN_stand_001", "SYN_wave_001"]
+    clip = large[0]
+    snippet = clip.snippets[0]
+    obs, labels = read_episode(clip.path, snippet.name, 0)
+    T = snippet.lengths[0]
+    assert obs.shape == (T + 1, 206) and labels.shape == (T, 56)
+    assert T == snippet.end - snippet.start - collect.REF_LOOKAHEAD  # a start-rollout runs to the end
+    with h5py.File(clip.path, "r") as f:
+        executed = f[f"{snippet.name}/0/actions"][()]
+    noise = (executed - labels)[np.abs(executed) < 0.999]
+    assert 0.09 < noise.std() < 0.11  # executed = clip(label + N(0, 0.1²))
+    # A random-start rollout begins somewhere in the snippet, not at its first frame.
+    rsi_obs, _ = read_episode(clip.path, snippet.name, 2)
+    assert snippet.lengths[2] < T or not np.allclose(rsi_obs[0], obs[0])
+    assert (paths.dataset("large") / "dataset_metrics.npz").exists()
+    assert (paths.clips / "mocap.h5").exists()
+
+
+def test_inspect_agrees_with_what_was_written(collected):
+    paths, _ = collected
+    out = subprocess.run([sys.executable, "-m", "hmg.data", "inspect", str(paths.dataset("large")), "--json"],
+                         capture_output=True, text=True, check=True)
+    info = json.loads(out.stdout)
+    infos = describe(paths.dataset("large"))
+    lengths = [T for c in infos for s in c.snippets for T in s.lengths]
+    assert info["clips"] == 4 and info["episodes"] == len(lengths) == 4 * 4
+    assert info["transitions"] == sum(lengths)
+    assert info["windows"] == sum(max(T - 31, 0) for T in lengths)
+
+
+def test_same_seed_same_files_whatever_the_process_count_and_resume(collected, tmp_path):
+    paths, _ = collected
+    one = RunPaths("smoke", tmp_path / "smoke")
+    collect.collect(DataConfig(**{**CFG.__dict__, "workers": 1}), one, progress=False)
+    reference = h5_contents(paths.dataset("large"))
+    ours = h5_contents(one.dataset("large"))
+    assert reference.keys() == ours.keys()
+    for k in reference:
+        np.testing.assert_array_equal(reference[k], ours[k], err_msg=k)
+    # A killed run leaves a temporary file and misses a clip: the rerun fills in exactly that clip.
+    victim = one.dataset("large") / "SYN_wave_000.hdf5"
+    victim.unlink()
+    (one.dataset("large") / "SYN_wave_000.hdf5.tmp").write_bytes(b"half-written")
+    kept = (one.dataset("large") / "SYN_stand_000.hdf5").stat().st_mtime_ns
+    collect.collect(DataConfig(**{**CFG.__dict__, "workers": 1}), one, progress=False)
+    assert (one.dataset("large") / "SYN_stand_000.hdf5").stat().st_mtime_ns == kept
+    for k, v in h5_contents(one.dataset("large")).items():
+        np.testing.assert_array_equal(v, reference[k], err_msg=k)
+
+
+def test_changed_parameters_rebuild(collected, tmp_path):
+    one = RunPaths("smoke", tmp_path / "smoke")
+    small_cfg = DataConfig(**{**CFG.__dict__, "families": ("stand",), "workers": 1})
+    collect.collect(small_cfg, one, progress=False)
+    assert len(describe(one.dataset("small"))) == 2
+    collect.collect(DataConfig(**{**small_cfg.__dict__, "noise": 0.05}), one, progress=False)
+    with h5py.File(one.dataset("small") / "SYN_stand_000.hdf5", "r") as f:
+        name = next(k for k in f if k.startswith("SYN"))
+        noise = f[f"{name}/0/actions"][()] - f[f"{name}/0/mean_actions"][()]
+    assert noise.std() < 0.07
+
+
+def test_paper_scale_needs_the_real_data(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "hmg.collect", "paper", "--runs", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "--mocapact-dir" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "hmg.collect", "paper", "--runs", str(tmp_path),
+                          "--mocapact-dir", str(tmp_path / "nowhere")], capture_output=True, text=True)
+    assert out.returncode != 0 and "nowhere" in out.stderr
