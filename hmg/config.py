@@ -7,14 +7,14 @@ from pathlib import Path
 
 import yaml
 
-from hmg.clips import FAMILIES
 from hmg.paths import PARAMS
 
 
 @dataclass(frozen=True)
 class DataConfig:
     """How the embedded expert dataset is built (or where the real MoCapAct data lies)."""
-    families: tuple[str, ...] = FAMILIES
+    families: tuple[str, ...] = ("stand", "wave", "arm_swing", "arms_raise", "reach", "head", "twist",
+                                 "side_bend", "fwd_bend", "squat", "weight_shift", "sway", "combo")
     """Behaviour families in the dataset (see hmg.clips.FAMILIES)."""
     train_per_family: int = 4
     """Training behaviours drawn per family."""
@@ -37,6 +37,8 @@ class DataConfig:
     """Paper scale: a directory with the real MoCapAct `small/` and `large/` rollout files."""
 
     def __post_init__(self):
+        from hmg.clips import FAMILIES  # noqa: PLC0415 (keeps MuJoCo out of configuration reading)
+
         unknown = [f for f in self.families if f not in FAMILIES]
         if unknown:
             raise ValueError(f"data.families: unknown {unknown}; expected some of {FAMILIES}")
@@ -60,6 +62,8 @@ def _build(cls, section: dict, where: str):
 class Params:
     scale: str
     data: DataConfig = field(default_factory=DataConfig)
+    train: dict = field(default_factory=dict)
+    """train.common, train.pretrain, train.finetune, train.scratch: TrainConfig fields (hmg.train)."""
 
 
 def load_params(scale_or_path: str) -> Params:
@@ -71,5 +75,9 @@ def load_params(scale_or_path: str) -> Params:
         raise FileNotFoundError(f"{path}: no such parameter file (scales: "
                                 f"{sorted(p.stem for p in PARAMS.glob('*.yaml'))})")
     raw = yaml.safe_load(path.read_text()) or {}
+    train = raw.get("train", {}) or {}
+    unknown = sorted(set(train) - {"common", "pretrain", "finetune", "scratch"})
+    if unknown:
+        raise ValueError(f"{path}: train: unknown sections {unknown}; expected common, pretrain, finetune, scratch")
     return Params(scale=raw.get("scale", path.stem),
-                  data=_build(DataConfig, raw.get("data", {}), f"{path}: data"))
+                  data=_build(DataConfig, raw.get("data", {}), f"{path}: data"), train=train)

@@ -12,15 +12,14 @@ from hmg.config import DataConfig
 from hmg.data import describe, read_episode, read_split
 from hmg.paths import RunPaths
 
-CFG = DataConfig(families=("stand", "wave"), train_per_family=1, val_per_family=1, duration=(2.0, 2.5),
-                 small_rollouts=1, large_rollouts=2, quality_rollouts=1, workers=2)
+from conftest import TINY
+
+CFG = DataConfig(**TINY)
 
 
 @pytest.fixture(scope="module")
-def collected(tmp_path_factory):
-    paths = RunPaths("smoke", tmp_path_factory.mktemp("runs") / "smoke")
-    rows = collect.collect(CFG, paths, progress=False)
-    return paths, rows
+def collected(tiny_runs):
+    return tiny_runs
 
 
 def h5_contents(directory):
