@@ -10,3 +10,9 @@ data:
   quality_rollouts: 1
   seed: 0
   workers: 2
+train:
+  common: {preset: nano, steps: 60, batch_size: 16, lr: 1.0e-3, warmup: 10, val_interval: 30,
+           val_windows: 256, checkpoint_interval: 30, log_interval: 10, obs_var_floor: 1.0e-4}
+  pretrain: {data: large}
+  finetune: {data: small, lr: 3.0e-4}
+  scratch: {data: large}
