@@ -6,10 +6,14 @@ SCALE    ?= default
 PY       := .venv/bin/python
 RUNS     := runs/$(SCALE)
 ENV      := .venv/.installed
-SOURCES  := $(wildcard hmg/*.py)
+# What each step's outputs depend on (the collection also fingerprints its own code and settings).
+DATA_SRC := $(addprefix hmg/,layout.py humanoid.py balance.py clips.py expert.py collect.py h5layout.py config.py)
+TRAIN_SRC := $(addprefix hmg/,model.py train.py data.py)
+MODELS   := $(RUNS)/models
+TRAIN    := $(PY) -m hmg.train
 export MUJOCO_GL ?= egl
 
-.PHONY: all env test data bench lock clean-data
+.PHONY: all env test data models bench lock clean-data
 .DELETE_ON_ERROR:
 
 all: data
@@ -26,11 +30,27 @@ test: $(ENV)
 
 # The collection resumes where a killed run stopped, and rebuilds when its parameters or code change.
 data: $(RUNS)/data/.done
-$(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(SOURCES)
+$(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(DATA_SRC)
 	$(PY) -m hmg.collect $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
 	touch $@
 
 # Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading.
+# The paper's models: HMG (pretrain on Large observations, fine-tune on Small), the two from-scratch
+# baselines MoCapAct-Large and MoCapAct-Small, and HMG on 1/4 and 1/2 of Small. Each run resumes.
+PRETRAIN := $(MODELS)/pretrain-large-s0/record.json
+RUN_DEPS := $(RUNS)/data/.done params/$(SCALE).yaml $(TRAIN_SRC)
+models: $(PRETRAIN) $(MODELS)/finetune-small-s0/record.json $(MODELS)/scratch-large-s0/record.json \
+        $(MODELS)/scratch-small-s0/record.json $(MODELS)/finetune-small-f0.25-s0/record.json \
+        $(MODELS)/finetune-small-f0.5-s0/record.json
+$(PRETRAIN): $(RUN_DEPS)
+	$(TRAIN) pretrain --scale $(SCALE) --data large --out $(@D)
+$(MODELS)/scratch-%-s0/record.json: $(RUN_DEPS)
+	$(TRAIN) scratch --scale $(SCALE) --data $* --out $(@D)
+$(MODELS)/finetune-small-s0/record.json: $(PRETRAIN)
+	$(TRAIN) finetune --scale $(SCALE) --data small --init $(<D) --out $(@D)
+$(MODELS)/finetune-small-f%-s0/record.json: $(PRETRAIN)
+	$(TRAIN) finetune --scale $(SCALE) --data small --fraction $* --init $(<D) --out $(@D)
+
 bench: $(ENV)
 	$(MAKE) data SCALE=smoke
 	$(PY) -m hmg.bench --data runs/smoke/data/large

@@ -18,11 +18,10 @@ import mujoco
 import numpy as np
 
 from hmg.balance import Statics
+from hmg.config import FAMILIES
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP
 
-FAMILIES = ("stand", "wave", "arm_swing", "arms_raise", "reach", "head", "twist", "side_bend",
-            "fwd_bend", "squat", "weight_shift", "sway", "combo")
 BLEND_SECONDS = 1.0    # channels fade in with a raised cosine, so every clip starts standing
 KEYFRAME_EVERY = 3     # IK every 0.09 s, poses linearly interpolated in between
 SNIPPET_MAX = 210      # MoCapAct's snippets: at most 210 frames, overlapping by 33

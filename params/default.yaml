@@ -12,3 +12,14 @@ data:
   quality_rollouts: 3
   seed: 0
   workers: 2
+# Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
+# MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
+# parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay
+# (reference/study-calibration.md). Fine-tuning uses a lower learning rate than pretraining, as the paper.
+train:
+  common: {preset: micro, dropout: 0.0, steps: 2000, batch_size: 64, lr: 1.0e-3, schedule: cosine,
+           warmup: 100, min_lr_ratio: 0.1, weight_decay: 0.1, val_interval: 200, val_windows: 2048,
+           checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 2}
+  pretrain: {data: large}
+  finetune: {data: small, lr: 3.0e-4, freeze: none}
+  scratch: {data: large}

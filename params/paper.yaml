@@ -4,3 +4,13 @@
 scale: paper
 data:
   mocapact_dir: null
+# MoCapAct's GPT and recipe (reference/mocapact.md §3): 8 layers, 8 heads, width 768, context 32,
+# dropout 0.1, batch 256, AdamW (0.9, 0.95), weight decay 0.1, clip 1.0, no schedule, validation every
+# 50 k steps. The paper pretrains for 2 M steps at lr 3e-6 and fine-tunes for 400 k steps at 3e-7.
+train:
+  common: {preset: paper, steps: 2000000, batch_size: 256, lr: 3.0e-6, schedule: constant, warmup: 0,
+           weight_decay: 0.1, grad_clip: 1.0, loss: gaussian_nll, upsample: true, val_interval: 50000,
+           val_windows: 65536, checkpoint_interval: 20000, log_interval: 100, threads: 8}
+  pretrain: {data: large, loss: mse}
+  finetune: {data: small, steps: 400000, lr: 3.0e-7}
+  scratch: {data: large}
