@@ -54,6 +54,7 @@ $(MODELS)/finetune-small-f%-s0/record.json: $(PRETRAIN)
 bench: $(ENV)
 	$(MAKE) data SCALE=smoke
 	$(PY) -m hmg.bench --data runs/smoke/data/large
+	$(PY) -m hmg.bench_train runs/smoke/data/large
 
 # Regenerate environment.lock from requirements.in (pip-tools in a throw-away environment).
 lock:
