@@ -37,7 +37,8 @@ def peak_matmul_flops(n: int = 2048, seconds: float = 3.0) -> float:
     return 2 * n ** 3 * count / (time.perf_counter() - t0)
 
 
-def _explicit_attention(self: CausalSelfAttention, x: torch.Tensor) -> torch.Tensor:
+def explicit_attention(self: CausalSelfAttention, x: torch.Tensor) -> torch.Tensor:
+    """MoCapAct's attention as written there: an explicit causal-masked softmax."""
     B, T, C = x.shape
     h = self.n_head
     k = self.key(x).view(B, T, h, C // h).transpose(1, 2)
@@ -104,7 +105,7 @@ def bench_training(data_dir, preset_name: str, batch_size: int, n_steps: int, pe
     model = GPT(preset(preset_name), "action")
     ours_sps = _steps_per_s(model, ours(), n_steps)
     original = CausalSelfAttention.forward
-    CausalSelfAttention.forward = _explicit_attention
+    CausalSelfAttention.forward = explicit_attention
     try:
         ref_sps = _steps_per_s(model, iter(reference_data), n_steps)
     finally:

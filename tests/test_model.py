@@ -1,24 +1,12 @@
 """MoCapAct's GPT: its parameter count, its maths, heads and freezing."""
-import math
 import subprocess
 import sys
 
 import pytest
 import torch
 
+from hmg.bench_train import explicit_attention
 from hmg.model import GPT, PRESETS, preset
-
-
-def explicit_attention(attn, x):
-    """MoCapAct's attention as written there: an explicit masked softmax."""
-    B, T, C = x.shape
-    h = attn.n_head
-    k = attn.key(x).view(B, T, h, C // h).transpose(1, 2)
-    q = attn.query(x).view(B, T, h, C // h).transpose(1, 2)
-    v = attn.value(x).view(B, T, h, C // h).transpose(1, 2)
-    att = (q @ k.transpose(-2, -1)) / math.sqrt(C // h)
-    att = att.masked_fill(torch.tril(torch.ones(T, T)) == 0, float("-inf")).softmax(dim=-1)
-    return attn.proj((att @ v).transpose(1, 2).reshape(B, T, C))
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
