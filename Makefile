@@ -38,7 +38,9 @@ $(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(DATA_SRC)
 # The paper's models: HMG (pretrain on Large observations, fine-tune on Small), the two from-scratch
 # baselines MoCapAct-Large and MoCapAct-Small, and HMG on 1/4 and 1/2 of Small. Each run resumes.
 PRETRAIN := $(MODELS)/pretrain-large-s0/record.json
-RUN_DEPS := $(RUNS)/data/.done params/$(SCALE).yaml $(TRAIN_SRC)
+# Models follow the data's fingerprint (rewritten only when the data really changes), not .done.
+RUN_DEPS := params/$(SCALE).yaml $(TRAIN_SRC) $(RUNS)/DATA_FINGERPRINT
+$(RUNS)/DATA_FINGERPRINT: $(RUNS)/data/.done ;
 models: $(PRETRAIN) $(MODELS)/finetune-small-s0/record.json $(MODELS)/scratch-large-s0/record.json \
         $(MODELS)/scratch-small-s0/record.json $(MODELS)/finetune-small-f0.25-s0/record.json \
         $(MODELS)/finetune-small-f0.5-s0/record.json

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import h5py
@@ -283,7 +283,6 @@ class Catalogue:
     val_per_family: int = 1
     duration: tuple[float, float] = (6.0, 10.0)
     seed: int = 0
-    behaviours: list[Behaviour] = field(default_factory=list)
 
     def draw(self) -> tuple[list[Behaviour], list[Behaviour]]:
         rng = np.random.default_rng(self.seed)

@@ -239,7 +239,13 @@ def _start_or_resume(cfg: DataConfig, paths: RunPaths) -> None:
             shutil.rmtree(d, ignore_errors=True)
     for d in (paths.clips, *(paths.dataset(s) for s in SETS)):
         d.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(key + "\n")
+    _write_if_changed(stamp, key)
+
+
+def _write_if_changed(path: Path, text: str) -> None:
+    """Keep the file's time when its content stays: Make rebuilds the models only for new data."""
+    if not path.exists() or path.read_text().strip() != text:
+        path.write_text(text + "\n")
 
 
 def collect(cfg: DataConfig, paths: RunPaths, progress: bool = True) -> list[dict]:
@@ -276,6 +282,7 @@ def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths) -> None:
     from hmg.data import clip_files  # noqa: PLC0415
 
     paths.data.mkdir(parents=True, exist_ok=True)
+    sources = []
     for s in SETS:
         source = Path(mocapact_dir).expanduser().resolve() / s
         clip_files(source)  # a clear error if it is missing or holds no clip file
@@ -283,7 +290,9 @@ def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths) -> None:
         if link.is_symlink() or link.exists():
             link.unlink()
         link.symlink_to(source, target_is_directory=True)
+        sources.append(str(source))
         print(f"{link} -> {source}")
+    _write_if_changed(paths.root / "DATA_FINGERPRINT", hashlib.sha1(" ".join(sources).encode()).hexdigest()[:16])
 
 
 def main(argv: list[str] | None = None) -> int:

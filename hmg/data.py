@@ -33,7 +33,7 @@ from hmg.h5layout import DataError
 from hmg.layout import ACT_DIM, CONTEXT, GPT_OBSERVABLES, OBS_DIM
 
 METRICS_FILE = "dataset_metrics.npz"
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: fractions counted over S+R
 MAX_CLIP_LEN, UPSAMPLING_MULTIPLIER = 210, 10  # MoCapAct's clip-length up-sampling constants
 
 
@@ -55,11 +55,17 @@ class SnippetInfo:
         return int(MAX_CLIP_LEN / (self.end - self.start) * UPSAMPLING_MULTIPLIER)
 
     def episodes(self, fraction: float = 1.0) -> list[int]:
-        """The first ceil(fraction·S) start-rollouts and first ceil(fraction·R) RSI rollouts."""
+        """round(fraction · (S+R)) rollouts (at least one), shared between the first start-rollouts and
+        the first RSI rollouts in proportion S : R. Counting over S+R keeps the ablation's ¼ and ½
+        distinct even for S = R = 2 (1 and 2 rollouts), where per-kind rounding would give 1+1 for both."""
         if not 0.0 < fraction <= 1.0:
             raise ValueError(f"fraction is {fraction}, expected 0 < fraction <= 1")
-        keep = lambda n: math.ceil(round(fraction * n, 9))  # noqa: E731 - round: 0.1·30 is 3.0000000000000004
-        return list(range(keep(self.n_start))) + list(range(self.n_start, self.n_start + keep(self.n_rsi)))
+        total = self.n_start + self.n_rsi
+        half_up = lambda x: math.floor(round(x, 9) + 0.5)  # noqa: E731 - round: 0.1·30 is 3.0000000000000004
+        keep = max(1, half_up(fraction * total))
+        n_start = min(self.n_start, max(1 if self.n_start else 0, half_up(keep * self.n_start / total)))
+        n_rsi = min(self.n_rsi, keep - n_start)
+        return list(range(n_start)) + list(range(self.n_start, self.n_start + n_rsi))
 
 
 @dataclass(frozen=True)

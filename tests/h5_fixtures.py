@@ -24,6 +24,7 @@ CLIPS = {
 # By hand: max(T − 31, 0) per episode.
 WINDOWS = (24 + 9 + 0 + 14) + (19 + 1 + 2 + 0) + 0  # 69
 WINDOWS_HALF = (24 + 0) + (19 + 2) + 0  # episodes 0 and 2 of every snippet: 45
+WINDOWS_QUARTER = 24 + 19 + 0  # episode 0 of every snippet: 43
 TRANSITIONS = 171 + 135 + 60
 WEIGHTS = {"SYN_wave_003-0-60": 35, "SYN_wave_003-45-100": 38, "SYN_walk_001-0-24": 87}  # int(210/L·10)
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from h5_fixtures import CLIPS, S, TRANSITIONS, WEIGHTS, WINDOWS, WINDOWS_HALF, gpt_values, write_dataset
+from h5_fixtures import CLIPS, S, TRANSITIONS, WEIGHTS, WINDOWS, WINDOWS_HALF, WINDOWS_QUARTER, gpt_values, write_dataset
 
 from hmg import h5layout
 from hmg.bench_data import bench_reading
@@ -75,11 +75,12 @@ def test_describe_reads_lengths_from_the_metrics(dataset):
 
 def test_fraction_keeps_the_first_start_and_rsi_rollouts():
     snippet = SnippetInfo("X-0-100", 0, 100, 10, (50,) * 20)
-    assert snippet.episodes(0.25) == [0, 1, 2, 10, 11, 12]
+    assert snippet.episodes(0.25) == [0, 1, 2, 10, 11]  # 5 of 20: 3 start + 2 RSI
     assert snippet.episodes(0.5) == [0, 1, 2, 3, 4, 10, 11, 12, 13, 14]
     assert snippet.episodes(1.0) == list(range(20))
-    assert SnippetInfo("X-0-100", 0, 100, 30, (50,) * 40).episodes(0.1) == [0, 1, 2, 30]  # ceil(0.1·30) = 3
-    assert SnippetInfo("X-0-100", 0, 100, 2, (50,) * 4).episodes(0.25) == [0, 2]
+    assert SnippetInfo("X-0-100", 0, 100, 30, (50,) * 40).episodes(0.1) == [0, 1, 2, 30]  # 4 of 40, 3 : 1
+    small = SnippetInfo("X-0-100", 0, 100, 2, (50,) * 4)  # the default scale's Small: S = R = 2
+    assert (small.episodes(0.25), small.episodes(0.5), small.episodes(1.0)) == ([0], [0, 2], [0, 1, 2, 3])
     with pytest.raises(ValueError, match="expected 0 < fraction <= 1"):
         snippet.episodes(0.0)
 
@@ -122,7 +123,7 @@ def test_fraction_and_upsampling_window_counts(dataset, tmp_path):
     directory, _ = dataset
     half = WindowDataset(build_cache(directory, tmp_path, fraction=0.5, progress=False))
     assert half.n_windows == WINDOWS_HALF
-    assert WindowDataset(build_cache(directory, tmp_path, fraction=0.25, progress=False)).n_windows == WINDOWS_HALF
+    assert WindowDataset(build_cache(directory, tmp_path, fraction=0.25, progress=False)).n_windows == WINDOWS_QUARTER
     up = WindowDataset(build_cache(directory, tmp_path, progress=False), upsample=True)
     per_snippet = {SNIP: 47, "SYN_wave_003-45-100": 22, "SYN_walk_001-0-24": 0}
     assert len(up) == sum(WEIGHTS[s] * n for s, n in per_snippet.items()) == 2481

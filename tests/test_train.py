@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from hmg import train as T
+from hmg.plots import learning_curves, save_figure
 
 TINY = ["--preset", "nano", "--batch-size", "8", "--val-interval", "10", "--val-windows", "64",
         "--log-interval", "5", "--checkpoint-interval", "10", "--warmup", "5", "--obs-var-floor", "1e-4", "--quiet"]
@@ -53,6 +54,9 @@ def test_three_regimes(tiny_runs, tmp_path):
     assert [l["step"] for l in log] == [5, 10, 15, 20]
     assert all({"train_loss", "samples_per_s", "wall_s"} <= l.keys() for l in log)
     assert "val_mse" in log[1] and log[-1]["val_mse"] > 0
+    fig = learning_curves({"pretrain": out / "pre", "HMG": out / "hmg", "scratch": out / "s"})
+    png, pdf = save_figure(fig, tmp_path / "fig", "learning_curves")
+    assert png.stat().st_size > 10_000 and pdf.exists()
     # Rerunning a finished run does nothing and returns its record.
     mtime = (out / "s" / "last.pt").stat().st_mtime_ns
     assert run(paths, "scratch", "--steps", "20", "--data", "small", "--fraction", "0.5", "--out", str(out / "s")) == 0
