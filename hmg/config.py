@@ -66,6 +66,8 @@ class Params:
     data: DataConfig = field(default_factory=DataConfig)
     train: dict = field(default_factory=dict)
     """train.common, train.pretrain, train.finetune, train.scratch: TrainConfig fields (hmg.train)."""
+    rollout: dict = field(default_factory=dict)
+    """RolloutConfig fields (hmg.rollout)."""
 
 
 def load_params(scale_or_path: str) -> Params:
@@ -82,4 +84,5 @@ def load_params(scale_or_path: str) -> Params:
     if unknown:
         raise ValueError(f"{path}: train: unknown sections {unknown}; expected common, pretrain, finetune, scratch")
     return Params(scale=raw.get("scale", path.stem),
-                  data=_build(DataConfig, raw.get("data", {}), f"{path}: data"), train=train)
+                  data=_build(DataConfig, raw.get("data", {}), f"{path}: data"), train=train,
+                  rollout=raw.get("rollout", {}) or {})

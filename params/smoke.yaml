@@ -16,3 +16,4 @@ train:
   pretrain: {data: large}
   finetune: {data: small, lr: 3.0e-4}
   scratch: {data: large}
+rollout: {episodes_per_clip: 2, max_steps: 80, batch_size: 4, workers: 2}

@@ -1,0 +1,159 @@
+"""The paper's motion-prediction metrics and the study's uncertainty: FID, ADE, FDE, DIV, durability,
+bootstrap intervals.
+
+Conventions (stated in every table that uses them):
+* FID: squared Fréchet distance (pytorch-fid's convention) between Gaussians fitted to features of
+  32-step observation windows, the features being the mean over the window of the hidden state after
+  block `layer` (default: the middle block) of the pretrained observation GPT.
+* ADE / FDE: per control step, the L2 norm of the 56 joint-angle differences (radians) to the
+  reference; ADE averages it over the steps after the prompt, FDE takes the last step. Episodes of
+  models compared with each other are cut to the steps that all of them have.
+* DIV: two independent seeded draws of n feature vectors; the mean Euclidean distance of the pairs.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from hmg.layout import CONTEXT, CONTROL_TIMESTEP
+
+
+class MetricError(ValueError):
+    pass
+
+
+# -- Fréchet distance -----------------------------------------------------------------------------------
+def frechet_distance(mu1, sigma1, mu2, sigma2, eps: float = 1e-6) -> float:
+    """‖μ₁−μ₂‖² + Tr Σ₁ + Tr Σ₂ − 2 Tr √(Σ₁Σ₂): non-finite square root → retry with ε on the diagonals;
+    an imaginary part above 1e-3 on the diagonal → error."""
+    mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
+    sigma1, sigma2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)
+    if mu1.shape != mu2.shape or sigma1.shape != sigma2.shape or sigma1.shape != (len(mu1), len(mu1)):
+        raise MetricError(f"Fréchet distance: means {mu1.shape}, {mu2.shape} and covariances {sigma1.shape}, "
+                          f"{sigma2.shape} do not match")
+    diff = mu1 - mu2
+    covmean = _sqrtm(sigma1 @ sigma2)
+    if not np.isfinite(covmean).all():
+        offset = np.eye(len(mu1)) * eps
+        covmean = _sqrtm((sigma1 + offset) @ (sigma2 + offset))
+    if np.iscomplexobj(covmean):
+        if not np.allclose(np.diagonal(covmean).imag, 0, atol=1e-3):
+            raise MetricError(f"Fréchet distance: imaginary component {np.max(np.abs(covmean.imag)):.3g} in √(Σ₁Σ₂)")
+        covmean = covmean.real
+    return float(diff @ diff + np.trace(sigma1) + np.trace(sigma2) - 2 * np.trace(covmean))
+
+
+def _sqrtm(a: np.ndarray) -> np.ndarray:
+    result = scipy.linalg.sqrtm(a)  # SciPy < 1.16 may return (sqrtm, error): take the first
+    return result[0] if isinstance(result, tuple) else result
+
+
+def gaussian(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    features = np.asarray(features, dtype=np.float64)
+    if features.ndim != 2 or len(features) <= features.shape[1]:
+        raise MetricError(f"FID needs more feature vectors than dimensions, got {features.shape}")
+    return features.mean(axis=0), np.cov(features, rowvar=False)
+
+
+def fid(generated: np.ndarray, real: np.ndarray) -> float:
+    return frechet_distance(*gaussian(generated), *gaussian(real))
+
+
+# -- features ---------------------------------------------------------------------------------------------
+def observation_windows(records: list[dict], skip: int = CONTEXT, stride: int = CONTEXT // 2) -> np.ndarray:
+    """32-step windows of each episode's observations after the first `skip` steps (the prompt)."""
+    out = []
+    for r in records:
+        obs = r["observations"][skip:]
+        out.extend(obs[s:s + CONTEXT] for s in range(0, len(obs) - CONTEXT + 1, stride))
+    return np.array(out, dtype=np.float32).reshape(-1, CONTEXT, r["observations"].shape[1] if records else 206)
+
+
+@torch.no_grad()
+def gpt_features(model, windows: np.ndarray, layer: int | None = None, batch: int = 512) -> np.ndarray:
+    """Mean over the window of the hidden state after block `layer` (1-based; default the middle one)."""
+    n_layer = model.config.n_layer
+    layer = max(n_layer // 2, 1) if layer is None else layer
+    if not 1 <= layer <= n_layer:
+        raise MetricError(f"feature layer {layer} is out of range: the model has blocks 1..{n_layer}")
+    model.eval()
+    out = [model.trunk(torch.from_numpy(windows[i:i + batch]), upto=layer).mean(dim=1).numpy()
+           for i in range(0, len(windows), batch)]
+    return np.concatenate(out) if out else np.zeros((0, model.config.n_embd), np.float32)
+
+
+# -- diversity ---------------------------------------------------------------------------------------------
+def diversity(features: np.ndarray, n: int = 200, seed: int = 0) -> float:
+    features = np.asarray(features, dtype=np.float64)
+    if features.ndim != 2 or len(features) < n:
+        raise MetricError(f"DIV needs at least n = {n} feature vectors, got {len(features)}")
+    rng = np.random.default_rng(seed)
+    first, second = rng.choice(len(features), n, replace=False), rng.choice(len(features), n, replace=False)
+    return float(np.linalg.norm(features[first] - features[second], axis=1).mean())
+
+
+# -- displacement errors ------------------------------------------------------------------------------------
+def displacement(joints: np.ndarray, reference: np.ndarray, prompt: int, horizon: int | None = None):
+    """(ADE, FDE) over steps prompt+1 .. horizon (default: the episode's last step)."""
+    err = np.linalg.norm(np.asarray(joints, np.float64) - np.asarray(reference, np.float64), axis=1)
+    end = len(err) - 1 if horizon is None else min(horizon, len(err) - 1)
+    if end <= prompt:
+        return np.nan, np.nan
+    return float(err[prompt + 1:end + 1].mean()), float(err[end])
+
+
+def aligned_displacement(records_by_model: dict[str, list[dict]], prompt: int = CONTEXT) -> dict[str, np.ndarray]:
+    """Per model, (episodes, 2) ADE/FDE with every episode cut to the steps that all models have."""
+    keyed = {m: {(r["clip"], r["episode"]): r for r in recs} for m, recs in records_by_model.items()}
+    common = sorted(set.intersection(*(set(k) for k in keyed.values())))
+    out = {m: [] for m in keyed}
+    for key in common:
+        horizon = min(len(keyed[m][key]["joints"]) - 1 for m in keyed)
+        for m in keyed:
+            r = keyed[m][key]
+            out[m].append(displacement(r["joints"], r["reference_joints"], prompt, horizon))
+    return {m: np.array(v, dtype=np.float64).reshape(-1, 2) for m, v in out.items()}
+
+
+# -- durability ---------------------------------------------------------------------------------------------
+def mean_length_per_clip(records: list[dict]) -> dict[str, float]:
+    by_clip: dict[str, list[float]] = {}
+    for r in records:
+        by_clip.setdefault(r["clip"], []).append(r["length"] * CONTROL_TIMESTEP)
+    return {c: float(np.mean(v)) for c, v in by_clip.items()}
+
+
+def durability(a: list[dict], b: list[dict], margin_s: float = 6.0) -> dict:
+    """The paper's durability comparison: over behaviours, how often A's mean episode length exceeds
+    B's by at least `margin_s` seconds and the mean of those differences; and the reverse."""
+    la, lb = mean_length_per_clip(a), mean_length_per_clip(b)
+    clips = sorted(set(la) & set(lb))
+    diff = np.array([la[c] - lb[c] for c in clips])
+    a_wins, b_wins = diff[diff >= margin_s], -diff[diff <= -margin_s]
+    return {"behaviours": len(clips), "a_longer": int(len(a_wins)),
+            "a_longer_mean_s": float(a_wins.mean()) if len(a_wins) else float("nan"),
+            "b_longer": int(len(b_wins)), "b_longer_mean_s": float(b_wins.mean()) if len(b_wins) else float("nan")}
+
+
+# -- uncertainty ------------------------------------------------------------------------------------------
+def bootstrap_ci(values, statistic=np.mean, n_resamples: int = 2000, level: float = 0.95, seed: int = 0):
+    """Percentile bootstrap interval over the given values (e.g. episodes)."""
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if len(values) == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    stats = np.array([statistic(values[rng.integers(0, len(values), len(values))]) for _ in range(n_resamples)])
+    alpha = (1 - level) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def mean_and_interval_over_seeds(per_seed, level: float = 0.95) -> tuple[float, float]:
+    """Mean over seeds and the half-width of its t interval (nan for a single seed)."""
+    from scipy import stats  # noqa: PLC0415
+
+    x = np.asarray(per_seed, dtype=np.float64)
+    if len(x) < 2:
+        return float(x.mean()), float("nan")
+    return float(x.mean()), float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))

@@ -1,0 +1,275 @@
+"""Motion completion in MuJoCo: a one-second expert prompt, then the policy alone, until it falls or 15 s.
+
+    python -m hmg.rollout --scale default --model runs/default/models/finetune-small-s0 --name HMG
+
+MoCapAct's protocol (reference/mocapact.md §4): a start frame drawn in the clip (or the clip start), 32
+prompt steps driven by the expert's clean action, then the policy. The policy's context is the last 32
+observations (a FIFO, as MoCapAct's GPTPolicy), its action the predicted mean clipped to [-1, 1]. The
+reference advances one frame per step and freezes at its last usable frame; an episode ends when a
+non-foot body touches the floor *and* the tracking error against the reference exceeds 0.3, or at 500
+steps (15 s) counted with the prompt. Episodes step in lock-step with one batched GPT forward per
+control step; batches are spread over processes. Episode i of a clip draws its start frame from
+(seed, clip, i), so results do not depend on the number of processes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from hmg.layout import CONTEXT, CONTROL_TIMESTEP
+
+TERMINATION_ERROR = 0.3
+REF_LOOKAHEAD = 5  # MoCapAct freezes the reference 5 frames before the clip end
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    episodes_per_clip: int = 4
+    prompt_steps: int = CONTEXT
+    max_steps: int = 500
+    """Episode cap in control steps, prompt included (500 = 15 s)."""
+    start: str = "random"
+    """random (a frame drawn in the clip, MoCapAct's --noalways_init_at_clip_start) or clip_start."""
+    dropout: bool = False
+    """Dropout on at evaluation (MoCapAct's --nodeterministic)."""
+    batch_size: int = 16
+    """Episodes stepped in lock-step by one process."""
+    seed: int = 0
+    workers: int = 2
+
+    def __post_init__(self):
+        if self.start not in ("random", "clip_start"):
+            raise ValueError(f"start {self.start!r}: expected random or clip_start")
+        if not 0 < self.prompt_steps < self.max_steps:
+            raise ValueError(f"expected 0 < prompt_steps ({self.prompt_steps}) < max_steps ({self.max_steps})")
+
+
+@dataclass(frozen=True)
+class Episode:
+    clip: str
+    index: int
+    start: int
+
+
+def plan_episodes(clips: dict[str, int], cfg: RolloutConfig) -> list[Episode]:
+    """`clips` maps clip id -> frame count. Start frames as MoCapAct's RSI: uniform in
+    [0, N - 1 - 5 - 31), so that a prompt and some policy steps fit before the reference ends."""
+    out = []
+    for clip, n_frames in clips.items():
+        last_start = max(n_frames - 1 - REF_LOOKAHEAD - (CONTEXT - 1), 1)
+        for i in range(cfg.episodes_per_clip):
+            rng = np.random.default_rng([cfg.seed, zlib.crc32(clip.encode()), i])
+            start = 0 if cfg.start == "clip_start" else int(rng.integers(0, last_start))
+            out.append(Episode(clip, i, start))
+    return out
+
+
+class Policy:
+    """A GPT with an action head as a batched controller over FIFO contexts of raw observations."""
+
+    def __init__(self, checkpoint: str | os.PathLike, dropout: bool = False):
+        from hmg.train import model_from_checkpoint  # noqa: PLC0415
+
+        self.model = model_from_checkpoint(checkpoint)
+        if self.model.head_kind != "action":
+            raise ValueError(f"{checkpoint}: the model has an {self.model.head_kind} head; a policy needs an "
+                             "action head (a fine-tuned or from-scratch run, not a pretraining run)")
+        self.model.train(dropout)
+
+    @torch.no_grad()
+    def act(self, contexts: np.ndarray) -> np.ndarray:
+        """Actions for (B, t, 206) contexts (t <= 32): the prediction at the last step, clipped."""
+        out = self.model(torch.from_numpy(contexts))[:, -1]
+        return np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
+
+
+_worker: dict = {}
+
+
+def _init_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
+    from hmg.balance import Statics  # noqa: PLC0415
+    from hmg.expert import build_standing  # noqa: PLC0415
+    from hmg.humanoid import Humanoid  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    h = Humanoid()
+    _worker.update(h=h, statics=Statics(h), standing=build_standing(h, cache_dir=clips_dir),
+                   clips_dir=Path(clips_dir), tracked={},
+                   policy=Policy(checkpoint, dropout) if checkpoint else None)
+
+
+def _tracked(clip: str):
+    from hmg import clips as C  # noqa: PLC0415
+    from hmg.collect import track  # noqa: PLC0415
+    from hmg.expert import Reference  # noqa: PLC0415
+
+    cache = _worker["tracked"]
+    if clip not in cache:
+        path = _worker["clips_dir"] / f"{clip}.expert.npz"
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: clip {clip!r} has no expert reference in {_worker['clips_dir']}")
+        z = np.load(path)
+        ref = Reference(z["qpos"], z["qvel"], z["act"], z["ctrl"])
+        behaviour = C.Behaviour.from_json(str(z["behaviour"]))
+        cache[clip] = track(_worker["h"], _worker["statics"], _worker["standing"], behaviour, ref)
+    return cache[clip]
+
+
+def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
+    """Step a batch of episodes in lock-step; returns one record per episode."""
+    episodes, cfg, batch_id = job
+    h, policy = _worker["h"], _worker["policy"]
+    if cfg.dropout:
+        torch.manual_seed(cfg.seed * 7919 + batch_id)
+    tracked = [_tracked(e.clip) for e in episodes]
+    datas = [h.new_data() for _ in episodes]
+    for e, t, d in zip(episodes, tracked, datas):
+        t.expert.reset(d, e.start)
+    n = len(episodes)
+    obs = [[h.gpt_observation(d)] for d in datas]
+    joints = [[d.qpos[h.qpos_idx].copy()] for d in datas]
+    length = np.zeros(n, dtype=np.int64)
+    fell = np.zeros(n, dtype=bool)
+    active = np.ones(n, dtype=bool)
+    for step in range(cfg.max_steps):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        if step < cfg.prompt_steps or policy is None:  # no policy: the expert continues (the Real row)
+            actions = [tracked[i].expert.label(datas[i], episodes[i].start + step) for i in idx]
+        else:
+            contexts = np.stack([np.asarray(obs[i][-CONTEXT:], dtype=np.float32) for i in idx])
+            actions = policy.act(contexts)
+        for i, a in zip(idx, actions):
+            d, t = datas[i], tracked[i]
+            h.step(d, a)
+            obs[i].append(h.gpt_observation(d))
+            joints[i].append(d.qpos[h.qpos_idx].copy())
+            length[i] = step + 1
+            frame = min(episodes[i].start + step + 1, len(t.ref_joints) - 1 - REF_LOOKAHEAD)
+            if h.non_foot_ground_contact(d) and \
+                    h.termination_error(d, t.ref_joints[frame], t.ref_bodies[frame]) > TERMINATION_ERROR:
+                fell[i], active[i] = True, False
+    records = []
+    for i, (e, t) in enumerate(zip(episodes, tracked)):
+        last = len(t.ref_joints) - 1 - REF_LOOKAHEAD
+        frames = np.minimum(e.start + np.arange(length[i] + 1), last)
+        records.append({"clip": e.clip, "family": t.behaviour.family, "episode": e.index, "start": e.start,
+                        "length": int(length[i]), "fell": bool(fell[i]), "capped": bool(length[i] == cfg.max_steps),
+                        "observations": np.array(obs[i], dtype=np.float32),
+                        "joints": np.array(joints[i], dtype=np.float32),
+                        "reference_joints": t.ref_joints[frames].astype(np.float32)})
+    return records
+
+
+def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_dir: str | os.PathLike,
+             cfg: RolloutConfig, progress: bool = True) -> list[dict]:
+    """Motion-completion records for every planned episode (checkpoint None: the expert itself)."""
+    if checkpoint is not None:
+        Policy(checkpoint)  # fail here, with a clear message, not inside a worker
+    missing = [c for c in clips if not (Path(clips_dir) / f"{c}.expert.npz").exists()]
+    if missing:
+        raise FileNotFoundError(f"{clips_dir}: no expert reference for clips {missing}")
+    episodes = plan_episodes(clips, cfg)
+    jobs = [(episodes[i:i + cfg.batch_size], cfg, b)
+            for b, i in enumerate(range(0, len(episodes), cfg.batch_size))]
+    init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
+    with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=_init_worker, initargs=init) as pool:
+        batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc="episodes", unit="batch",
+                            disable=not progress))
+    return [r for batch in batches for r in batch]
+
+
+# -- records on disk ----------------------------------------------------------------------------------
+RAGGED = ("observations", "joints", "reference_joints")
+
+
+def save_records(records: list[dict], path: str | os.PathLike, meta: dict, config: dict | None = None) -> Path:
+    """One NPZ (ragged arrays concatenated, with offsets) plus a CSV summary beside it, atomically."""
+    import pandas as pd  # noqa: PLC0415
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = np.array([len(r["observations"]) for r in records], dtype=np.int64)
+    arrays = {k: np.concatenate([r[k] for r in records]) for k in RAGGED}
+    table = pd.DataFrame([{k: v for k, v in r.items() if k not in RAGGED} for r in records])
+    for k, v in meta.items():
+        table.insert(0, k, v)
+    table["seconds"] = table["length"] * CONTROL_TIMESTEP
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, offsets=np.r_[0, np.cumsum(rows)], meta=json.dumps({**meta, "config": config}),
+             table=table.to_json(), **arrays)
+    os.replace(tmp, path)
+    csv = path.with_suffix(".csv")
+    table.to_csv(csv.with_name(csv.name + ".tmp"), index=False)
+    os.replace(csv.with_name(csv.name + ".tmp"), csv)
+    return path
+
+
+def load_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
+    import pandas as pd  # noqa: PLC0415
+    from io import StringIO  # noqa: PLC0415
+
+    with np.load(path) as z:
+        offsets, meta = z["offsets"], json.loads(str(z["meta"]))
+        table = pd.read_json(StringIO(str(z["table"])))
+        arrays = {k: z[k] for k in RAGGED}
+    records = []
+    for i, row in enumerate(table.to_dict("records")):
+        a, b = offsets[i], offsets[i + 1]
+        records.append({**row, **{k: arrays[k][a:b] for k in RAGGED}})
+    return records, meta
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hmg.config import load_params  # noqa: PLC0415
+    from hmg.data import describe, read_split  # noqa: PLC0415
+    from hmg.paths import RunPaths  # noqa: PLC0415
+
+    p = argparse.ArgumentParser(prog="python -m hmg.rollout", description=__doc__.splitlines()[0])
+    p.add_argument("--scale", default="smoke")
+    p.add_argument("--runs", default=None)
+    p.add_argument("--model", default=None, help="a run directory or checkpoint with an action head; "
+                                                  "omitted: the expert continues after the prompt (Real)")
+    p.add_argument("--name", default=None, help="model name in the records (default: the run directory)")
+    p.add_argument("--split", default="val", choices=("train", "val"))
+    p.add_argument("--out", default=None)
+    p.add_argument("--quiet", action="store_true")
+    for field in ("episodes_per_clip", "max_steps", "batch_size", "seed", "workers"):
+        p.add_argument(f"--{field.replace('_', '-')}", dest=field, type=int, default=None)
+    p.add_argument("--start", default=None, choices=("random", "clip_start"))
+    p.add_argument("--dropout", action="store_true", default=None)
+    args = p.parse_args(argv)
+    try:
+        params = load_params(args.scale)
+        cfg = RolloutConfig(**{**params.rollout, **{k: v for k, v in vars(args).items()
+                                                   if k in RolloutConfig.__dataclass_fields__ and v is not None}})
+        paths = RunPaths.for_scale(params.scale, args.runs)
+        data_dir = paths.dataset("large")
+        names = read_split(data_dir, args.split)
+        lengths = {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data_dir, names, check_episodes=False)}
+        name = args.name or (Path(args.model).name if args.model else "expert")
+        records = evaluate(args.model, lengths, paths.clips, cfg, progress=not args.quiet)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else paths.root / "evaluation" / f"{name}-{args.split}.npz"
+    save_records(records, out, {"model": name, "split": args.split, "seed": cfg.seed}, config=asdict(cfg))
+    lengths_s = np.array([r["length"] for r in records]) * CONTROL_TIMESTEP
+    print(json.dumps({"out": str(out), "episodes": len(records), "mean_length_s": float(lengths_s.mean()),
+                      "fell": int(sum(r["fell"] for r in records))}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""Motion completion through the real entry points: falls, caps, prompts, determinism, bad input."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hmg import rollout as R
+from hmg import train as T
+from hmg.data import describe, read_split
+
+FAST = ["--preset", "nano", "--batch-size", "8", "--val-interval", "10", "--val-windows", "32",
+        "--checkpoint-interval", "10", "--warmup", "2", "--obs-var-floor", "1e-4", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_runs, tmp_path_factory):
+    paths, _ = tiny_runs
+    out = tmp_path_factory.mktemp("models")
+    runs = str(paths.root.parent)
+    assert T.main(["scratch", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "10", "--out", str(out / "s")]) == 0
+    assert T.main(["pretrain", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "10", "--out", str(out / "p")]) == 0
+    ckpt = torch.load(out / "s" / "best.pt", weights_only=False)
+    ckpt["model"]["head.weight"].zero_()  # a policy that always outputs ctrl 0
+    torch.save(ckpt, out / "zero.pt")
+    data = paths.dataset("large")
+    clips = {c.clip_id: max(s.end for s in c.snippets) + 1
+             for c in describe(data, read_split(data, "train"), check_episodes=False)}
+    return paths, out, clips
+
+
+def by_key(records):
+    return {(r["clip"], r["episode"]): r for r in records}
+
+
+def test_zero_actions_fall_after_the_prompt_and_the_expert_reaches_the_cap(setup):
+    paths, out, clips = setup
+    cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=150, batch_size=2, workers=2, start="clip_start")
+    zero = R.evaluate(out / "zero.pt", clips, paths.clips, cfg, progress=False)
+    expert = R.evaluate(None, clips, paths.clips, cfg, progress=False)
+    for r in zero:
+        assert r["fell"] and not r["capped"]
+        assert cfg.prompt_steps < r["length"] < cfg.max_steps  # the length counts the expert prompt
+        assert len(r["observations"]) == len(r["joints"]) == len(r["reference_joints"]) == r["length"] + 1
+    for r in expert:
+        assert r["capped"] and not r["fell"] and r["length"] == cfg.max_steps
+    # During the prompt both follow the expert: identical joints up to step 32.
+    for key, r in by_key(zero).items():
+        np.testing.assert_array_equal(r["joints"][:cfg.prompt_steps + 1], by_key(expert)[key]["joints"][:cfg.prompt_steps + 1])
+
+
+def test_same_seed_same_records_whatever_the_process_count(setup, tmp_path):
+    paths, out, clips = setup
+    cfg = R.RolloutConfig(episodes_per_clip=3, max_steps=60, batch_size=2, workers=2)
+    a = R.evaluate(out / "s", clips, paths.clips, cfg, progress=False)
+    b = R.evaluate(out / "s", clips, paths.clips, R.RolloutConfig(**{**cfg.__dict__, "workers": 1, "batch_size": 4}),
+                   progress=False)
+    assert len({r["start"] for r in a}) > 1  # random start frames
+    for key, r in by_key(a).items():
+        s = by_key(b)[key]
+        assert (r["start"], r["length"], r["fell"]) == (s["start"], s["length"], s["fell"])
+        np.testing.assert_allclose(r["joints"], s["joints"], atol=1e-5)
+    path = R.save_records(a, tmp_path / "eval" / "s-train.npz", {"model": "s", "split": "train", "seed": 0})
+    loaded, meta = R.load_records(path)
+    assert meta["model"] == "s" and len(loaded) == len(a)
+    np.testing.assert_array_equal(loaded[3]["reference_joints"], a[3]["reference_joints"])
+    assert path.with_suffix(".csv").read_text().splitlines()[0].startswith("seed,split,model,clip")
+
+
+def test_entry_point_and_bad_input(setup, tmp_path, capsys):
+    paths, out, clips = setup
+    runs = str(paths.root.parent)
+    args = ["--scale", "smoke", "--runs", runs, "--episodes-per-clip", "1", "--max-steps", "40", "--quiet"]
+    assert R.main([*args, "--model", str(out / "s"), "--split", "val", "--out", str(tmp_path / "e.npz")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 2 and (tmp_path / "e.csv").exists()
+    assert R.main([*args, "--model", str(out / "p")]) == 2
+    assert "needs an action head" in capsys.readouterr().err
+    assert R.main([*args, "--model", str(tmp_path / "nothing")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no expert reference"):
+        R.evaluate(out / "s", {"SYN_ghost_000": 100}, paths.clips, R.RolloutConfig(), progress=False)
