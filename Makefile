@@ -13,10 +13,10 @@ MODELS   := $(RUNS)/models
 TRAIN    := $(PY) -m hmg.train
 export MUJOCO_GL ?= egl
 
-.PHONY: all env test data models bench lock clean-data
+.PHONY: all env test data models evaluate bench lock clean-data
 .DELETE_ON_ERROR:
 
-all: data
+all: data models evaluate
 
 env: $(ENV)
 $(ENV): environment.lock pyproject.toml
@@ -52,6 +52,19 @@ $(MODELS)/finetune-small-s0/record.json: $(PRETRAIN)
 	$(TRAIN) finetune --scale $(SCALE) --data small --init $(<D) --out $(@D)
 $(MODELS)/finetune-small-f%-s0/record.json: $(PRETRAIN)
 	$(TRAIN) finetune --scale $(SCALE) --data small --fraction $* --init $(<D) --out $(@D)
+
+# Motion completion of every model on training and validation behaviours, and the expert itself (Real).
+EVAL        := $(RUNS)/evaluation
+EVAL_MODELS := HMG:finetune-small-s0 MoCapAct-Large:scratch-large-s0 MoCapAct-Small:scratch-small-s0 \
+               HMG-quarter:finetune-small-f0.25-s0 HMG-half:finetune-small-f0.5-s0
+define eval_rule
+$(EVAL)/$(1)-%.npz: $(MODELS)/$(2)/record.json hmg/rollout.py
+	$(PY) -m hmg.rollout --scale $(SCALE) --model $(MODELS)/$(2) --name $(1) --split $$* --out $$@ --quiet
+endef
+$(foreach m,$(EVAL_MODELS),$(eval $(call eval_rule,$(word 1,$(subst :, ,$(m))),$(word 2,$(subst :, ,$(m))))))
+$(EVAL)/expert-%.npz: $(RUNS)/DATA_FINGERPRINT hmg/rollout.py
+	$(PY) -m hmg.rollout --scale $(SCALE) --name expert --split $* --out $@ --quiet
+evaluate: $(foreach m,expert $(foreach p,$(EVAL_MODELS),$(word 1,$(subst :, ,$(p)))),$(EVAL)/$(m)-train.npz $(EVAL)/$(m)-val.npz)
 
 bench: $(ENV)
 	$(MAKE) data SCALE=smoke

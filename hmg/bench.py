@@ -13,6 +13,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -58,16 +59,71 @@ def bench_collection(seconds: float = 10.0) -> dict:
             "collection_share_of_raw": round(collect_sps / raw_sps, 3)}
 
 
+def bench_rollout(checkpoint, clips_dir, clips: dict[str, int], steps: int = 200, batch: int = 16) -> dict:
+    """Batched motion completion (one process) against raw mj_step x 6 on the same model, and against
+    MoCapAct's way: one episode at a time in dm_control's composer environment, batch-1 GPT forwards."""
+    from hmg import rollout as R  # noqa: PLC0415
+    from hmg.layout import CONTEXT, GPT_OBSERVABLES  # noqa: PLC0415
+
+    cfg = R.RolloutConfig(episodes_per_clip=max(1, -(-batch // len(clips))), max_steps=steps, batch_size=batch,
+                          start="clip_start", workers=1)
+    R._init_worker(str(clips_dir), str(checkpoint), False)
+    episodes = R.plan_episodes(clips, cfg)[:batch]
+    R.run_batch((episodes[:2], cfg, 0))  # warm the reference cache
+    t0 = time.perf_counter()
+    records = R.run_batch((episodes, cfg, 0))
+    batched = sum(r["length"] for r in records) / (time.perf_counter() - t0)
+
+    h, policy = R._worker["h"], R._worker["policy"]
+    tracked = R._tracked(episodes[0].clip)
+    data = h.new_data()
+    n_raw, t0 = 0, time.perf_counter()
+    while n_raw < 2000:
+        tracked.expert.reset(data, 0)
+        for k in range(steps):
+            data.ctrl[:] = tracked.expert.ref.ctrl[min(k, len(tracked.expert.ref.ctrl) - 1)]
+            mujoco.mj_step(h.model, data, SUBSTEPS)
+        n_raw += steps
+    raw = n_raw / (time.perf_counter() - t0)
+
+    env = h.env
+    keys = ["walker/" + n for n, _ in GPT_OBSERVABLES]
+    n_env, t0 = 0, time.perf_counter()
+    while n_env < 1000:
+        env.reset()
+        with env.physics.reset_context():
+            tracked.expert.reset(env.physics.data.ptr, 0)
+        context = []
+        timestep = None
+        for k in range(steps):
+            obs = h.gpt_observation(env.physics.data.ptr) if timestep is None else \
+                np.concatenate([np.ravel(timestep.observation[key]) for key in keys]).astype(np.float32)
+            context = (context + [obs])[-CONTEXT:]
+            action = policy.act(np.array(context, dtype=np.float32)[None])[0]
+            timestep = env.step(action)
+            n_env += 1
+    composer = n_env / (time.perf_counter() - t0)
+    return {"batched_control_steps_per_s": round(batched, 1), "raw_mj_step_x6_per_s": round(raw, 1),
+            "share_of_raw_physics": round(batched / raw, 3), "composer_one_episode_per_s": round(composer, 1),
+            "speedup_vs_composer": round(batched / composer, 2), "batch": batch,
+            "parameters": policy.model.n_params()}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=None, help="a MoCapAct-layout directory (default: runs/smoke/data/large)")
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--policy", default=None, help="a run directory with an action head, for the rollout benchmark")
     args = p.parse_args(argv)
     from hmg.bench_data import bench_reading  # noqa: PLC0415
+    from hmg.data import describe  # noqa: PLC0415
 
     result = {"collection": bench_collection(args.seconds)}
-    data = args.data or RunPaths.for_scale("smoke").dataset("large")
+    data = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
     result["reading"] = bench_reading(data)
+    if args.policy:
+        clips = {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data, check_episodes=False)}
+        result["rollout"] = bench_rollout(args.policy, data.parent.parent / "clips", clips)
     print(json.dumps(result))
     return 0
 

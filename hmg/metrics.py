@@ -157,3 +157,81 @@ def mean_and_interval_over_seeds(per_seed, level: float = 0.95) -> tuple[float, 
     if len(x) < 2:
         return float(x.mean()), float("nan")
     return float(x.mean()), float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+
+
+# -- tables ---------------------------------------------------------------------------------------------------
+def length_summary(records_by_model: dict[str, list[dict]], seed: int = 0):
+    """Per model: episodes, mean episode length (s) with its bootstrap 95 % interval, share capped."""
+    import pandas as pd  # noqa: PLC0415
+
+    rows = []
+    for model, records in records_by_model.items():
+        seconds = np.array([r["length"] for r in records]) * CONTROL_TIMESTEP
+        lo, hi = bootstrap_ci(seconds, seed=seed)
+        rows.append({"model": model, "episodes": len(records), "mean length (s)": seconds.mean(),
+                     "95% CI": f"[{lo:.2f}, {hi:.2f}]", "median (s)": float(np.median(seconds)),
+                     "reached the cap": float(np.mean([r["capped"] for r in records]))})
+    return pd.DataFrame(rows)
+
+
+def durability_table(records_by_model: dict[str, list[dict]], pairs: list[tuple[str, str]], margin_s: float = 6.0):
+    """The paper's "Motion Generation Durability" table for (A, B) pairs."""
+    import pandas as pd  # noqa: PLC0415
+
+    rows = []
+    for a, b in pairs:
+        d = durability(records_by_model[a], records_by_model[b], margin_s)
+        rows.append({"A": a, "B": b, "behaviours": d["behaviours"],
+                     f"A longer by ≥ {margin_s:g} s": d["a_longer"], "mean difference (s)": d["a_longer_mean_s"],
+                     f"B longer by ≥ {margin_s:g} s": d["b_longer"], "mean difference B (s)": d["b_longer_mean_s"]})
+    return pd.DataFrame(rows)
+
+
+def prediction_scores(records_by_model: dict[str, list[dict]], real: list[dict], feature_model,
+                      layer: int | None = None, div_n: int = 200, replications: int = 20,
+                      bootstrap: int = 200, seed: int = 0):
+    """The "Motion Prediction Scores" table: FID, ADE, FDE and DIV per model, and the Real row (the
+    expert continuing after the same prompts). FID: bootstrap over episodes; ADE/FDE: bootstrap over
+    episodes after cutting every model's episode to the common steps; DIV: mean ± 1.96 std/√20 over
+    20 seeded replications."""
+    import pandas as pd  # noqa: PLC0415
+
+    real_windows = observation_windows(real)
+    real_features = gpt_features(feature_model, real_windows, layer)
+    displacement_by_model = aligned_displacement({**records_by_model, "Real": real})
+    rows = []
+    for model, records in [*records_by_model.items(), ("Real", real)]:
+        per_episode = [gpt_features(feature_model, observation_windows([r]), layer) for r in records]
+        features = np.concatenate(per_episode) if per_episode else np.zeros((0, 1))
+        row = {"model": model, "windows": len(features)}
+        if model != "Real":
+            row["FID"] = fid(features, real_features) if len(features) > features.shape[1] else np.nan
+            rng = np.random.default_rng(seed)
+            boots = []
+            for _ in range(bootstrap if np.isfinite(row["FID"]) else 0):
+                pick = rng.integers(0, len(per_episode), len(per_episode))
+                sample = np.concatenate([per_episode[i] for i in pick])
+                if len(sample) > sample.shape[1]:
+                    boots.append(fid(sample, real_features))
+            row["FID 95% CI"] = f"[{np.quantile(boots, 0.025):.3g}, {np.quantile(boots, 0.975):.3g}]" if boots else ""
+        ade_fde = displacement_by_model[model]
+        for j, name in enumerate(("ADE", "FDE")):
+            row[name] = float(np.nanmean(ade_fde[:, j])) if len(ade_fde) else np.nan
+            lo, hi = bootstrap_ci(ade_fde[:, j], seed=seed) if len(ade_fde) else (np.nan, np.nan)
+            row[f"{name} 95% CI"] = f"[{lo:.3g}, {hi:.3g}]"
+        if len(features) >= div_n:
+            divs = [diversity(features, div_n, seed + k) for k in range(replications)]
+            row["DIV"] = float(np.mean(divs))
+            row["DIV ± (95%)"] = float(1.96 * np.std(divs) / np.sqrt(replications))
+        else:
+            row["DIV"], row["DIV ± (95%)"] = np.nan, np.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+CONVENTIONS = ("FID: squared Fréchet distance between Gaussians of GPT features (mean over each 32-step "
+               "observation window of the hidden state after the middle block of the pretrained observation "
+               "model), generated windows after the prompt vs the expert's (Real). ADE/FDE: L2 norm of the 56 "
+               "joint-angle errors (rad) to the reference per step, averaged over the steps after the prompt / "
+               "at the last step, every model's episode cut to the steps that all models have. DIV: mean "
+               "Euclidean distance of 200 random feature pairs, mean ± 95 % over 20 replications.")

@@ -77,13 +77,17 @@ class CausalSelfAttention(nn.Module):
         self.resid_drop = nn.Dropout(c.dropout)
         self.n_head = c.n_head
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, last_only: bool = False) -> torch.Tensor:
+        """Causal self-attention; with `last_only`, only the last position's output (its query sees
+        every key, so no mask is needed)."""
         B, T, C = x.shape
         shape = (B, T, self.n_head, C // self.n_head)
         k = self.key(x).view(shape).transpose(1, 2)
-        q = self.query(x).view(shape).transpose(1, 2)
         v = self.value(x).view(shape).transpose(1, 2)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=True,
+        if last_only:
+            x, T = x[:, -1:], 1
+        q = self.query(x).view(B, T, self.n_head, C // self.n_head).transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=not last_only,
                                            dropout_p=self.attn_pdrop if self.training else 0.0)
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
 
@@ -97,8 +101,9 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(c.n_embd, 4 * c.n_embd), nn.GELU(),
                                  nn.Linear(4 * c.n_embd, c.n_embd), nn.Dropout(c.dropout))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x))
+    def forward(self, x: torch.Tensor, last_only: bool = False) -> torch.Tensor:
+        y = self.attn(self.ln1(x), last_only)
+        x = (x[:, -1:] if last_only else x) + y
         return x + self.mlp(self.ln2(x))
 
 
@@ -152,6 +157,16 @@ class GPT(nn.Module):
             obs = obs.unsqueeze(1)
         out = self.head(self.trunk(obs))
         return out.squeeze(1) if squeeze else out
+
+    def forward_last(self, obs: torch.Tensor) -> torch.Tensor:
+        """The head's output at the last position only, (B, out): what a policy needs each control
+        step. The last block runs for that position alone, which saves a fraction 1/n_layer of the work."""
+        T = obs.shape[1]
+        if T > self.config.block_size:
+            raise ValueError(f"context of {T} steps exceeds block_size {self.config.block_size}")
+        x = self.drop(self.tok_emb(self.normalise(obs)) + self.pos_emb[:, :T])
+        x = self.blocks[-1](self.blocks[:-1](x), last_only=True)
+        return self.head(self.ln_f(x))[:, 0]
 
     def swap_head(self, head: str) -> None:
         """Keep the trunk; a freshly initialised head of the other kind (pretraining -> control)."""

@@ -89,7 +89,7 @@ class Policy:
     @torch.no_grad()
     def act(self, contexts: np.ndarray) -> np.ndarray:
         """Actions for (B, t, 206) contexts (t <= 32): the prediction at the last step, clipped."""
-        out = self.model(torch.from_numpy(contexts))[:, -1]
+        out = self.model.forward_last(torch.from_numpy(contexts))
         return np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
 
 

@@ -23,3 +23,6 @@ train:
   pretrain: {data: large}
   finetune: {data: small, lr: 3.0e-4, freeze: none}
   scratch: {data: large}
+# Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
+# until it falls or 500 steps (15 s, prompt included).
+rollout: {episodes_per_clip: 2, max_steps: 500, batch_size: 16, workers: 2, seed: 0}

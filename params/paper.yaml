@@ -14,3 +14,5 @@ train:
   pretrain: {data: large, loss: mse}
   finetune: {data: small, steps: 400000, lr: 3.0e-7}
   scratch: {data: large}
+# MoCapAct's evaluation: 100 episodes per clip snippet, 500 steps, dropout on (--nodeterministic).
+rollout: {episodes_per_clip: 100, max_steps: 500, dropout: true, batch_size: 64, workers: 8}

@@ -37,6 +37,8 @@ def test_attention_is_causal_and_equals_the_explicit_softmax():
     torch.testing.assert_close(model(x2)[:, :20], y[:, :20])
     assert not torch.allclose(model(x2)[:, 20:], y[:, 20:])
     assert model(x[:, 0]).shape == (3, 56)  # a 2-D input gets a time axis added and removed
+    torch.testing.assert_close(model.forward_last(x), y[:, -1], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(model.forward_last(x[:, :7]), model(x[:, :7])[:, -1], atol=1e-5, rtol=1e-5)
 
 
 def test_initialisation_and_normalisation():

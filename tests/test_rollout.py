@@ -80,3 +80,22 @@ def test_entry_point_and_bad_input(setup, tmp_path, capsys):
     assert "no such checkpoint" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no expert reference"):
         R.evaluate(out / "s", {"SYN_ghost_000": 100}, paths.clips, R.RolloutConfig(), progress=False)
+
+
+def test_scores_from_records(setup):
+    from hmg import metrics as M
+    from hmg.train import model_from_checkpoint
+
+    paths, out, clips = setup
+    cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=120, batch_size=2, workers=2)
+    records = {"scratch": R.evaluate(out / "s", clips, paths.clips, cfg, progress=False),
+               "zero": R.evaluate(out / "zero.pt", clips, paths.clips, cfg, progress=False)}
+    real = R.evaluate(None, clips, paths.clips, cfg, progress=False)
+    table = M.prediction_scores(records, real, model_from_checkpoint(out / "p"), div_n=5, replications=3, bootstrap=20)
+    assert list(table["model"]) == ["scratch", "zero", "Real"]
+    real_row = table.set_index("model").loc["Real"]
+    assert real_row["ADE"] < table.set_index("model").loc["zero", "ADE"]  # the expert tracks its reference
+    lengths = M.length_summary({**records, "expert": real})
+    assert lengths.set_index("model").loc["expert", "reached the cap"] == 1.0
+    d = M.durability_table({**records, "expert": real}, [("expert", "zero")], margin_s=1.0)
+    assert d.iloc[0]["behaviours"] == 2 and d.iloc[0]["A longer by ≥ 1 s"] == 2
