@@ -229,9 +229,57 @@ def prediction_scores(records_by_model: dict[str, list[dict]], real: list[dict],
     return pd.DataFrame(rows)
 
 
+PAPER_PAIRS = (("HMG", "MoCapAct-Large"), ("HMG", "MoCapAct-Small"), ("MoCapAct-Large", "MoCapAct-Small"))
 CONVENTIONS = ("FID: squared Fréchet distance between Gaussians of GPT features (mean over each 32-step "
                "observation window of the hidden state after the middle block of the pretrained observation "
                "model), generated windows after the prompt vs the expert's (Real). ADE/FDE: L2 norm of the 56 "
                "joint-angle errors (rad) to the reference per step, averaged over the steps after the prompt / "
                "at the last step, every model's episode cut to the steps that all models have. DIV: mean "
                "Euclidean distance of 200 random feature pairs, mean ± 95 % over 20 replications.")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Tables and plots from a scale's evaluation records: python -m hmg.metrics --scale default."""
+    import argparse  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    from hmg.paths import RunPaths  # noqa: PLC0415
+    from hmg.plots import episode_lengths, save_figure  # noqa: PLC0415
+    from hmg.report import save_table  # noqa: PLC0415
+    from hmg.rollout import load_records  # noqa: PLC0415
+    from hmg.train import model_from_checkpoint  # noqa: PLC0415
+
+    p = argparse.ArgumentParser(prog="python -m hmg.metrics", description=main.__doc__)
+    p.add_argument("--scale", default="smoke")
+    p.add_argument("--runs", default=None)
+    p.add_argument("--models", nargs="+", default=["HMG", "MoCapAct-Large", "MoCapAct-Small", "HMG-quarter", "HMG-half"])
+    p.add_argument("--features", default="pretrain-large-s0", help="pretraining run whose middle block gives FID features")
+    p.add_argument("--margin", type=float, default=6.0)
+    args = p.parse_args(argv)
+    paths = RunPaths.for_scale(args.scale, args.runs)
+    evaluation = paths.root / "evaluation"
+    try:
+        feature_model = model_from_checkpoint(paths.root / "models" / args.features)
+        for split in ("train", "val"):
+            records = {m: load_records(evaluation / f"{m}-{split}.npz")[0] for m in args.models}
+            real = load_records(evaluation / f"expert-{split}.npz")[0]
+            where = "training" if split == "train" else "validation"
+            save_figure(episode_lengths({**records, "expert": real}, f"Episode length on {where} behaviours",
+                                        cap_s=real[0]["length"] * CONTROL_TIMESTEP if real else None),
+                        paths.figures, f"episode_lengths_{split}")
+            save_table(length_summary({**records, "expert": real}), paths.figures, f"episode_lengths_{split}",
+                       f"Episode lengths on {where} behaviours, scale `{args.scale}` (bootstrap 95 % CI over episodes).")
+            pairs = [(a, b) for a, b in PAPER_PAIRS if a in records and b in records]
+            save_table(durability_table(records, pairs, args.margin), paths.figures, f"durability_{split}",
+                       f"Motion generation durability on {where} behaviours, scale `{args.scale}`: behaviours "
+                       f"where one model's mean episode outlasts the other's by ≥ {args.margin:g} s.")
+            save_table(prediction_scores(records, real, feature_model), paths.figures, f"prediction_scores_{split}",
+                       f"Motion prediction scores on {where} behaviours, scale `{args.scale}`. {CONVENTIONS}")
+    except (FileNotFoundError, RuntimeError, MetricError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -47,3 +47,23 @@ def learning_curves(runs: dict[str, str | os.PathLike]):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     return fig
+
+
+def episode_lengths(records_by_model: dict[str, list[dict]], title: str, cap_s: float | None = None):
+    """Box plots of episode length (s) per model, with every episode as a dot (the paper's Figs. 5-6)."""
+    import numpy as np  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(records_by_model), 4))
+    names = list(records_by_model)
+    seconds = [np.array([r["length"] for r in records_by_model[m]]) * 0.03 for m in names]
+    ax.boxplot(seconds, showmeans=True, widths=0.5)
+    ax.set_xticks(range(1, len(names) + 1), names)
+    rng = np.random.default_rng(0)
+    for i, s in enumerate(seconds, start=1):
+        ax.scatter(i + rng.uniform(-0.15, 0.15, len(s)), s, s=6, alpha=0.4, color="k", zorder=3)
+    if cap_s is not None:
+        ax.axhline(cap_s, ls="--", color="grey", lw=1, label=f"cap {cap_s:g} s")
+        ax.legend(loc="lower right", fontsize=8)
+    ax.set(ylabel="episode length (s), prompt included", title=title)
+    ax.grid(axis="y", alpha=0.3)
+    return fig

@@ -264,7 +264,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
         optimizer.load_state_dict(ckpt["optimizer"])
         step, best = ckpt["step"], tuple(ckpt["best"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        if ckpt.get("done"):
+        if ckpt.get("done"):  # finished: nothing to train (delete the directory to train again)
             return ckpt["record"]
     elif world.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -333,14 +333,19 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     final = {"run": cfg.run_name(), "steps": step, "best_val_mse": best[0], "best_step": best[1],
              "parameters": model.n_params(), "wall_s": _wall(log_path)}
     checkpoint(last, done=True, record=final)
-    if world.main:  # the run's completion marker (a Make target)
-        tmp = out / "record.json.tmp"
-        tmp.write_text(json.dumps(final, indent=2))
-        os.replace(tmp, out / "record.json")
+    if world.main:
+        _write_record(out, final)
     if world.size > 1:
         dist.barrier()
         dist.destroy_process_group()
     return final
+
+
+def _write_record(out: Path, record: dict) -> None:
+    """The run's completion marker (a Make target)."""
+    tmp = out / "record.json.tmp"
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, out / "record.json")
 
 
 def _with_config(model: GPT, config) -> GPT:

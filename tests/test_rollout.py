@@ -99,3 +99,24 @@ def test_scores_from_records(setup):
     assert lengths.set_index("model").loc["expert", "reached the cap"] == 1.0
     d = M.durability_table({**records, "expert": real}, [("expert", "zero")], margin_s=1.0)
     assert d.iloc[0]["behaviours"] == 2 and d.iloc[0]["A longer by ≥ 1 s"] == 2
+
+
+def test_metrics_entry_point_writes_tables_and_plots(setup):
+    from hmg import metrics as M
+
+    paths, out, clips = setup
+    cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=100, batch_size=4, workers=2)
+    val = paths.dataset("large")
+    val_clips = {c.clip_id: max(s.end for s in c.snippets) + 1
+                 for c in describe(val, read_split(val, "val"), check_episodes=False)}
+    for split, which in (("train", clips), ("val", val_clips)):
+        for name, model in (("HMG", out / "s"), ("MoCapAct-Small", out / "zero.pt"), ("expert", None)):
+            R.save_records(R.evaluate(model, which, paths.clips, cfg, progress=False),
+                           paths.root / "evaluation" / f"{name}-{split}.npz", {"model": name, "split": split, "seed": 0})
+    assert M.main(["--scale", "smoke", "--runs", str(paths.root.parent), "--models", "HMG", "MoCapAct-Small",
+                   "--features", str(out / "p"), "--margin", "1"]) == 0
+    figures = paths.root / "figures"
+    for name in ("episode_lengths_train.png", "durability_val.md", "prediction_scores_train.tex"):
+        assert (figures / name).exists(), name
+    durability = (figures / "durability_train.csv").read_text().splitlines()
+    assert durability[1].startswith("HMG,MoCapAct-Small,2,")
