@@ -54,11 +54,53 @@ class RolloutConfig:
             raise ValueError(f"expected 0 < prompt_steps ({self.prompt_steps}) < max_steps ({self.max_steps})")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Episode:
     clip: str
     index: int
     start: int
+    replay: "Replay | None" = None
+    """A recorded start-rollout whose actions drive the prompt (else the expert drives it)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Replay:
+    """The prompt of MoCapAct data without its clip experts (reference/mocapact.md §4.4): the state of
+    a start-rollout's first observation row, then its recorded executed actions, open-loop. Only
+    approximate: the state is rebuilt from float32 observations, and MuJoCo versions differ."""
+    qpos: np.ndarray
+    qvel: np.ndarray
+    act: np.ndarray
+    actions: np.ndarray  # (prompt steps, 56)
+
+
+STATE_OBSERVABLES = ("position", "orientation", "joints_pos", "joints_vel", "sensors_velocimeter",
+                     "sensors_gyro", "actuator_activation")
+
+
+def replay_prompt(path: str | os.PathLike, snippet: str, episode: int, steps: int = CONTEXT) -> Replay:
+    """The first `steps` recorded actions of an episode and the physics state of its first row, from
+    the observables that determine it (root position and orientation, root velocities from the
+    velocimeter and gyro at the root's origin, joint angles and velocities, actuator activations)."""
+    import h5py  # noqa: PLC0415
+    import mujoco  # noqa: PLC0415
+
+    with h5py.File(path, "r") as f:
+        names = f["observable_indices/walker"]
+        missing = [n for n in STATE_OBSERVABLES if n not in names]
+        if missing:
+            raise ValueError(f"{path}: a replayed prompt needs observables {missing} (not stored)")
+        row = f[f"{snippet}/{episode}/observations/proprioceptive"][0]
+        actions = f[f"{snippet}/{episode}/actions"][:steps].astype(np.float64)
+        o = {n: row[names[n][()]].astype(np.float64) for n in STATE_OBSERVABLES}
+    if len(actions) < steps:
+        raise ValueError(f"{path}: {snippet}/{episode} has {len(actions)} actions, fewer than the {steps} prompt steps")
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, o["orientation"])
+    rotation = o["orientation"].reshape(3, 3)
+    qpos = np.r_[o["position"], quat, o["joints_pos"]]
+    qvel = np.r_[rotation @ o["sensors_velocimeter"], o["sensors_gyro"], o["joints_vel"]]
+    return Replay(qpos, qvel, o["actuator_activation"], actions)
 
 
 def plan_episodes(clips: dict[str, int], cfg: RolloutConfig) -> list[Episode]:
@@ -108,7 +150,7 @@ def _init_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
                    policy=Policy(checkpoint, dropout) if checkpoint else None)
 
 
-def _tracked(clip: str):
+def _tracked(clip: str, required: bool = True):
     from hmg import clips as C  # noqa: PLC0415
     from hmg.collect import track  # noqa: PLC0415
     from hmg.expert import Reference  # noqa: PLC0415
@@ -117,6 +159,8 @@ def _tracked(clip: str):
     if clip not in cache:
         path = _worker["clips_dir"] / f"{clip}.expert.npz"
         if not path.exists():
+            if not required:
+                return None
             raise FileNotFoundError(f"{path}: clip {clip!r} has no expert reference in {_worker['clips_dir']}")
         z = np.load(path)
         ref = Reference(z["qpos"], z["qvel"], z["act"], z["ctrl"])
@@ -131,10 +175,16 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
     h, policy = _worker["h"], _worker["policy"]
     if cfg.dropout:
         torch.manual_seed(cfg.seed * 7919 + batch_id)
-    tracked = [_tracked(e.clip) for e in episodes]
+    tracked = [_tracked(e.clip, required=e.replay is None or policy is None) for e in episodes]
     datas = [h.new_data() for _ in episodes]
     for e, t, d in zip(episodes, tracked, datas):
-        t.expert.reset(d, e.start)
+        if e.replay is None:
+            t.expert.reset(d, e.start)
+        else:
+            qpos, qvel = np.zeros(h.model.nq), np.zeros(h.model.nv)
+            qpos[:7], qpos[h.qpos_idx] = e.replay.qpos[:7], e.replay.qpos[7:]
+            qvel[:6], qvel[h.dof_idx] = e.replay.qvel[:6], e.replay.qvel[6:]
+            h.set_state(d, qpos, qvel, e.replay.act)
     n = len(episodes)
     obs = [[h.gpt_observation(d)] for d in datas]
     joints = [[d.qpos[h.qpos_idx].copy()] for d in datas]
@@ -146,7 +196,8 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
         if not len(idx):
             break
         if step < cfg.prompt_steps or policy is None:  # no policy: the expert continues (the Real row)
-            actions = [tracked[i].expert.label(datas[i], episodes[i].start + step) for i in idx]
+            actions = [episodes[i].replay.actions[step] if step < cfg.prompt_steps and episodes[i].replay
+                       else tracked[i].expert.label(datas[i], episodes[i].start + step) for i in idx]
         else:
             contexts = np.stack([np.asarray(obs[i][-CONTEXT:], dtype=np.float32) for i in idx])
             actions = policy.act(contexts)
@@ -156,31 +207,54 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
             obs[i].append(h.gpt_observation(d))
             joints[i].append(d.qpos[h.qpos_idx].copy())
             length[i] = step + 1
+            if not h.non_foot_ground_contact(d):
+                continue
+            if t is None:  # no reference (real MoCapAct data without its mocap file): a fall ends it
+                fell[i], active[i] = True, False
+                continue
             frame = min(episodes[i].start + step + 1, len(t.ref_joints) - 1 - REF_LOOKAHEAD)
-            if h.non_foot_ground_contact(d) and \
-                    h.termination_error(d, t.ref_joints[frame], t.ref_bodies[frame]) > TERMINATION_ERROR:
+            if h.termination_error(d, t.ref_joints[frame], t.ref_bodies[frame]) > TERMINATION_ERROR:
                 fell[i], active[i] = True, False
     records = []
     for i, (e, t) in enumerate(zip(episodes, tracked)):
-        last = len(t.ref_joints) - 1 - REF_LOOKAHEAD
-        frames = np.minimum(e.start + np.arange(length[i] + 1), last)
-        records.append({"clip": e.clip, "family": t.behaviour.family, "episode": e.index, "start": e.start,
+        if t is None:
+            reference = np.full((length[i] + 1, len(h.qpos_idx)), np.nan)
+        else:
+            frames = np.minimum(e.start + np.arange(length[i] + 1), len(t.ref_joints) - 1 - REF_LOOKAHEAD)
+            reference = t.ref_joints[frames]
+        records.append({"clip": e.clip, "family": t.behaviour.family if t else "", "episode": e.index,
+                        "start": e.start, "prompt": "replay" if e.replay else "expert",
                         "length": int(length[i]), "fell": bool(fell[i]), "capped": bool(length[i] == cfg.max_steps),
                         "observations": np.array(obs[i], dtype=np.float32),
                         "joints": np.array(joints[i], dtype=np.float32),
-                        "reference_joints": t.ref_joints[frames].astype(np.float32)})
+                        "reference_joints": reference.astype(np.float32)})
     return records
 
 
+def plan_replays(data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConfig) -> list[Episode]:
+    """Replayed prompts: per snippet, its first start-rollouts (at most episodes_per_clip)."""
+    from hmg.data import describe  # noqa: PLC0415
+
+    out = []
+    for info in describe(data_dir, clips, check_episodes=False):
+        for s in info.snippets:
+            for i in range(min(s.n_start, cfg.episodes_per_clip)):
+                if s.lengths[i] >= cfg.prompt_steps:
+                    out.append(Episode(info.clip_id, len(out), s.start, replay_prompt(info.path, s.name, i, cfg.prompt_steps)))
+    return out
+
+
 def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_dir: str | os.PathLike,
-             cfg: RolloutConfig, progress: bool = True) -> list[dict]:
-    """Motion-completion records for every planned episode (checkpoint None: the expert itself)."""
+             cfg: RolloutConfig, progress: bool = True, episodes: list[Episode] | None = None) -> list[dict]:
+    """Motion-completion records for every planned episode (checkpoint None: the expert itself).
+    `episodes` overrides the plan (e.g. replayed prompts from `plan_replays`)."""
     if checkpoint is not None:
         Policy(checkpoint)  # fail here, with a clear message, not inside a worker
-    missing = [c for c in clips if not (Path(clips_dir) / f"{c}.expert.npz").exists()]
-    if missing:
-        raise FileNotFoundError(f"{clips_dir}: no expert reference for clips {missing}")
-    episodes = plan_episodes(clips, cfg)
+    if episodes is None:
+        missing = [c for c in clips if not (Path(clips_dir) / f"{c}.expert.npz").exists()]
+        if missing:
+            raise FileNotFoundError(f"{clips_dir}: no expert reference for clips {missing}")
+        episodes = plan_episodes(clips, cfg)
     jobs = [(episodes[i:i + cfg.batch_size], cfg, b)
             for b, i in enumerate(range(0, len(episodes), cfg.batch_size))]
     init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
@@ -248,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     for field in ("episodes_per_clip", "max_steps", "batch_size", "seed", "workers"):
         p.add_argument(f"--{field.replace('_', '-')}", dest=field, type=int, default=None)
     p.add_argument("--start", default=None, choices=("random", "clip_start"))
+    p.add_argument("--prompt", default="expert", choices=("expert", "replay"),
+                   help="expert: the clip's expert drives the prompt; replay: a start-rollout's recorded "
+                        "actions from its first state (for MoCapAct data, whose experts are not here)")
     p.add_argument("--dropout", action="store_true", default=None)
     args = p.parse_args(argv)
     try:
@@ -259,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
         names = read_split(data_dir, args.split)
         lengths = {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data_dir, names, check_episodes=False)}
         name = args.name or (Path(args.model).name if args.model else "expert")
-        records = evaluate(args.model, lengths, paths.clips, cfg, progress=not args.quiet)
+        replays = plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None
+        records = evaluate(args.model, lengths, paths.clips, cfg, progress=not args.quiet, episodes=replays)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -120,3 +120,23 @@ def test_metrics_entry_point_writes_tables_and_plots(setup):
         assert (figures / name).exists(), name
     durability = (figures / "durability_train.csv").read_text().splitlines()
     assert durability[1].startswith("HMG,MoCapAct-Small,2,")
+
+
+def test_replayed_prompt_reproduces_the_recorded_rollout(setup):
+    from hmg.data import read_episode
+
+    paths, out, clips = setup
+    cfg = R.RolloutConfig(episodes_per_clip=1, max_steps=60, batch_size=4, workers=1)
+    data = paths.dataset("large")
+    episodes = R.plan_replays(data, list(clips), cfg)
+    assert len(episodes) == len(clips) and all(e.replay is not None for e in episodes)
+    records = R.evaluate(out / "s", clips, paths.clips, cfg, progress=False, episodes=episodes)
+    info = describe(data, [episodes[0].clip], check_episodes=False)[0]
+    recorded, _ = read_episode(info.path, info.snippets[0].name, 0)
+    replayed = records[0]["observations"][:cfg.prompt_steps + 1]
+    # The state rebuilt from the first row and the recorded actions give the recorded observations back,
+    # up to float32 rounding of the state amplified over 32 steps.
+    np.testing.assert_allclose(replayed[:, :56], recorded[:cfg.prompt_steps + 1, :56], atol=5e-3)
+    assert records[0]["prompt"] == "replay"
+    with pytest.raises(ValueError, match="fewer than the 500 prompt steps"):
+        R.replay_prompt(info.path, info.snippets[0].name, 0, steps=500)
