@@ -1,5 +1,5 @@
 # hmg: every expensive step is a file target, so nothing reruns needlessly.
-#   make            environment + the embedded default study's data
+#   make            environment + the embedded default study: data, models, evaluation, metrics
 #   make test       the test suite
 #   make data SCALE=smoke|default|paper [MOCAPACT=DIR]
 SCALE    ?= default
@@ -13,10 +13,10 @@ MODELS   := $(RUNS)/models
 TRAIN    := $(PY) -m hmg.train
 export MUJOCO_GL ?= egl
 
-.PHONY: all env test data models evaluate bench lock clean-data
+.PHONY: all env test data models evaluate metrics bench lock clean-data
 .DELETE_ON_ERROR:
 
-all: data models evaluate
+all: data models evaluate metrics
 
 env: $(ENV)
 $(ENV): environment.lock pyproject.toml
@@ -64,12 +64,20 @@ endef
 $(foreach m,$(EVAL_MODELS),$(eval $(call eval_rule,$(word 1,$(subst :, ,$(m))),$(word 2,$(subst :, ,$(m))))))
 $(EVAL)/expert-%.npz: $(RUNS)/DATA_FINGERPRINT hmg/rollout.py
 	$(PY) -m hmg.rollout --scale $(SCALE) --name expert --split $* --out $@ --quiet
-evaluate: $(foreach m,expert $(foreach p,$(EVAL_MODELS),$(word 1,$(subst :, ,$(p)))),$(EVAL)/$(m)-train.npz $(EVAL)/$(m)-val.npz)
+EVAL_FILES  := $(foreach m,expert $(foreach p,$(EVAL_MODELS),$(word 1,$(subst :, ,$(p)))),$(EVAL)/$(m)-train.npz $(EVAL)/$(m)-val.npz)
+evaluate: $(EVAL_FILES)
 
-bench: $(ENV)
-	$(MAKE) data SCALE=smoke
-	$(PY) -m hmg.bench --data runs/smoke/data/large
-	$(PY) -m hmg.bench_train runs/smoke/data/large
+# Episode-length box plots and tables, durability, motion prediction scores (FID/ADE/FDE/DIV).
+FIGURES := $(if $(filter default,$(SCALE)),figures,$(RUNS)/figures)
+metrics: $(FIGURES)/prediction_scores_val.md
+$(FIGURES)/prediction_scores_val.md: $(EVAL_FILES) hmg/metrics.py hmg/plots.py
+	$(PY) -m hmg.metrics --scale $(SCALE)
+
+# Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading,
+# training throughput, and batched motion completion with the scale's MoCapAct-Large model.
+bench: $(RUNS)/data/.done $(MODELS)/scratch-large-s0/record.json
+	$(PY) -m hmg.bench --data $(RUNS)/data/large --policy $(MODELS)/scratch-large-s0
+	$(PY) -m hmg.bench_train $(RUNS)/data/large
 
 # Regenerate environment.lock from requirements.in (pip-tools in a throw-away environment).
 lock:
