@@ -73,6 +73,9 @@ def observation_windows(records: list[dict], skip: int = CONTEXT, stride: int = 
 @torch.no_grad()
 def gpt_features(model, windows: np.ndarray, layer: int | None = None, batch: int = 512) -> np.ndarray:
     """Mean over the window of the hidden state after block `layer` (1-based; default the middle one)."""
+    if model.head_kind != "observation":
+        raise MetricError(f"FID features come from the pretrained observation model; this one has an "
+                          f"{model.head_kind} head")
     n_layer = model.config.n_layer
     layer = max(n_layer // 2, 1) if layer is None else layer
     if not 1 <= layer <= n_layer:

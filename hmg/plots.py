@@ -18,7 +18,8 @@ def save_figure(fig, directory: str | os.PathLike, name: str) -> list[Path]:
     for suffix in (".png", ".pdf"):
         path = directory / f"{name}{suffix}"
         tmp = path.with_name(f".{path.stem}.tmp{suffix}")
-        fig.savefig(tmp, dpi=150, bbox_inches="tight")
+        metadata = {"CreationDate": None} if suffix == ".pdf" else None  # same figure, same bytes
+        fig.savefig(tmp, dpi=150, bbox_inches="tight", metadata=metadata)
         os.replace(tmp, path)
         out.append(path)
     plt.close(fig)

@@ -81,5 +81,7 @@ def test_gpt_features_pick_a_block():
     np.testing.assert_allclose(M.gpt_features(model, windows), f1)  # the middle block of 2 is the first
     with pytest.raises(M.MetricError, match="out of range"):
         M.gpt_features(model, windows, layer=3)
+    with pytest.raises(M.MetricError, match="observation model"):
+        M.gpt_features(GPT(preset("nano"), "action"), windows)
     records = [{"observations": np.zeros((100, 206), np.float32)}]
     assert M.observation_windows(records).shape == (3, 32, 206)  # 68 steps after the prompt, stride 16
