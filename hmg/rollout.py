@@ -187,7 +187,7 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
             h.set_state(d, qpos, qvel, e.replay.act)
     n = len(episodes)
     obs = [[h.gpt_observation(d)] for d in datas]
-    joints = [[d.qpos[h.qpos_idx].copy()] for d in datas]
+    qpos = [[d.qpos.copy()] for d in datas]
     length = np.zeros(n, dtype=np.int64)
     fell = np.zeros(n, dtype=bool)
     active = np.ones(n, dtype=bool)
@@ -205,7 +205,7 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
             d, t = datas[i], tracked[i]
             h.step(d, a)
             obs[i].append(h.gpt_observation(d))
-            joints[i].append(d.qpos[h.qpos_idx].copy())
+            qpos[i].append(d.qpos.copy())
             length[i] = step + 1
             if not h.non_foot_ground_contact(d):
                 continue
@@ -226,7 +226,8 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
                         "start": e.start, "prompt": "replay" if e.replay else "expert",
                         "length": int(length[i]), "fell": bool(fell[i]), "capped": bool(length[i] == cfg.max_steps),
                         "observations": np.array(obs[i], dtype=np.float32),
-                        "joints": np.array(joints[i], dtype=np.float32),
+                        "qpos": np.array(qpos[i], dtype=np.float32),
+                        "joints": np.array(qpos[i], dtype=np.float32)[:, h.qpos_idx],
                         "reference_joints": reference.astype(np.float32)})
     return records
 
@@ -265,7 +266,7 @@ def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_
 
 
 # -- records on disk ----------------------------------------------------------------------------------
-RAGGED = ("observations", "joints", "reference_joints")
+RAGGED = ("observations", "qpos", "joints", "reference_joints")
 
 
 def save_records(records: list[dict], path: str | os.PathLike, meta: dict, config: dict | None = None) -> Path:
