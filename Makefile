@@ -1,22 +1,27 @@
 # hmg: every expensive step is a file target, so nothing reruns needlessly.
-#   make            environment + the embedded default study: data, models, evaluation, metrics
-#   make test       the test suite
-#   make data SCALE=smoke|default|paper [MOCAPACT=DIR]
+#   make                 the environment, then the default study: every figure and table (make figures)
+#   make test            the test suite (it also executes every notebook at smoke scale)
+#   make figures SCALE=smoke|default|paper [SEEDS=0,1,2] [MOCAPACT=DIR]
+#   make help            all targets
 SCALE    ?= default
 PY       := .venv/bin/python
 RUNS     := runs/$(SCALE)
 ENV      := .venv/.installed
-# What each step's outputs depend on (the collection also fingerprints its own code and settings).
+# What the data depends on (the collection also fingerprints its own code and settings).
 DATA_SRC := $(addprefix hmg/,layout.py humanoid.py balance.py clips.py expert.py collect.py h5layout.py config.py)
-TRAIN_SRC := $(addprefix hmg/,model.py train.py data.py)
-MODELS   := $(RUNS)/models
-TRAIN    := $(PY) -m hmg.train
 export MUJOCO_GL ?= egl
+export MPLBACKEND ?= Agg
 
-.PHONY: all env test data models evaluate metrics bench lock clean-data
+.PHONY: all help env test data pretrain models ablation durability metrics qualitative figures lab bench lock \
+        clean clean-data
 .DELETE_ON_ERROR:
 
-all: data models evaluate metrics
+all: figures
+
+help:
+	@echo "make env | test | data | pretrain | models | ablation | durability | metrics | qualitative |"
+	@echo "     figures (all of the study) | lab (JupyterLab) | bench | lock | clean | clean-data"
+	@echo "variables: SCALE=smoke|default|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
 
 env: $(ENV)
 $(ENV): environment.lock pyproject.toml
@@ -34,49 +39,40 @@ $(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(DATA_SRC)
 	$(PY) -m hmg.collect $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
 	touch $@
 
-# Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading.
-# The paper's models: HMG (pretrain on Large observations, fine-tune on Small), the two from-scratch
-# baselines MoCapAct-Large and MoCapAct-Small, and HMG on 1/4 and 1/2 of Small. Each run resumes.
-PRETRAIN := $(MODELS)/pretrain-large-s0/record.json
-# Models follow the data's fingerprint (rewritten only when the data really changes), not .done.
-RUN_DEPS := params/$(SCALE).yaml $(TRAIN_SRC) $(RUNS)/DATA_FINGERPRINT
-$(RUNS)/DATA_FINGERPRINT: $(RUNS)/data/.done ;
-models: $(PRETRAIN) $(MODELS)/finetune-small-s0/record.json $(MODELS)/scratch-large-s0/record.json \
-        $(MODELS)/scratch-small-s0/record.json $(MODELS)/finetune-small-f0.25-s0/record.json \
-        $(MODELS)/finetune-small-f0.5-s0/record.json
-$(PRETRAIN): $(RUN_DEPS)
-	$(TRAIN) pretrain --scale $(SCALE) --data large --out $(@D)
-$(MODELS)/scratch-%-s0/record.json: $(RUN_DEPS)
-	$(TRAIN) scratch --scale $(SCALE) --data $* --out $(@D)
-$(MODELS)/finetune-small-s0/record.json: $(PRETRAIN)
-	$(TRAIN) finetune --scale $(SCALE) --data small --init $(<D) --out $(@D)
-$(MODELS)/finetune-small-f%-s0/record.json: $(PRETRAIN)
-	$(TRAIN) finetune --scale $(SCALE) --data small --fraction $* --init $(<D) --out $(@D)
+# The study, notebook by notebook (papermill, headless). Each executed notebook is a file target under
+# runs/<scale>/notebooks/; its steps reuse what earlier runs left (finished training runs, saved
+# evaluation records), so a second `make figures` reruns nothing.
+NB_DIR    := $(RUNS)/notebooks
+NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_metrics 07_qualitative
+PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200
+NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
+$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(wildcard hmg/*.py) | $(ENV)
+	@mkdir -p $(@D)
+	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@
+$(NB_DIR)/01_data.ipynb: $(RUNS)/data/.done
+$(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb
+$(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb
+$(NB_DIR)/04_dataset_size.ipynb: $(NB_DIR)/03_models.ipynb
+$(NB_DIR)/05_durability.ipynb: $(NB_DIR)/03_models.ipynb
+$(NB_DIR)/06_metrics.ipynb: $(NB_DIR)/05_durability.ipynb
+$(NB_DIR)/07_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
 
-# Motion completion of every model on training and validation behaviours, and the expert itself (Real).
-EVAL        := $(RUNS)/evaluation
-EVAL_MODELS := HMG:finetune-small-s0 MoCapAct-Large:scratch-large-s0 MoCapAct-Small:scratch-small-s0 \
-               HMG-quarter:finetune-small-f0.25-s0 HMG-half:finetune-small-f0.5-s0
-define eval_rule
-$(EVAL)/$(1)-%.npz: $(MODELS)/$(2)/record.json hmg/rollout.py
-	$(PY) -m hmg.rollout --scale $(SCALE) --model $(MODELS)/$(2) --name $(1) --split $$* --out $$@ --quiet
-endef
-$(foreach m,$(EVAL_MODELS),$(eval $(call eval_rule,$(word 1,$(subst :, ,$(m))),$(word 2,$(subst :, ,$(m))))))
-$(EVAL)/expert-%.npz: $(RUNS)/DATA_FINGERPRINT hmg/rollout.py
-	$(PY) -m hmg.rollout --scale $(SCALE) --name expert --split $* --out $@ --quiet
-EVAL_FILES  := $(foreach m,expert $(foreach p,$(EVAL_MODELS),$(word 1,$(subst :, ,$(p)))),$(EVAL)/$(m)-train.npz $(EVAL)/$(m)-val.npz)
-evaluate: $(EVAL_FILES)
+pretrain:    $(NB_DIR)/02_pretrain.ipynb
+models:      $(NB_DIR)/03_models.ipynb
+ablation:    $(NB_DIR)/04_dataset_size.ipynb
+durability:  $(NB_DIR)/05_durability.ipynb
+metrics:     $(NB_DIR)/06_metrics.ipynb
+qualitative: $(NB_DIR)/07_qualitative.ipynb
+figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
-# Episode-length box plots and tables, durability, motion prediction scores (FID/ADE/FDE/DIV).
-FIGURES := $(if $(filter default,$(SCALE)),figures,$(RUNS)/figures)
-metrics: $(FIGURES)/prediction_scores_val.md
-$(FIGURES)/prediction_scores_val.md: $(EVAL_FILES) hmg/metrics.py hmg/plots.py
-	$(PY) -m hmg.metrics --scale $(SCALE)
+# JupyterLab on the notebooks (the same kernel and package).
+lab: $(ENV)
+	$(PY) -m jupyter lab notebooks/
 
 # Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading,
 # training throughput, and batched motion completion with the scale's MoCapAct-Large model.
-bench: $(RUNS)/data/.done $(MODELS)/scratch-large-s0/record.json
-	$(PY) -m hmg.bench --data $(RUNS)/data/large --policy $(MODELS)/scratch-large-s0
+bench: $(NB_DIR)/03_models.ipynb
+	$(PY) -m hmg.bench --data $(RUNS)/data/large --policy $(RUNS)/models/scratch-large-s0
 	$(PY) -m hmg.bench_train $(RUNS)/data/large
 
 # Regenerate environment.lock from requirements.in (pip-tools in a throw-away environment).
@@ -84,6 +80,10 @@ lock:
 	python3 -m venv /tmp/hmg-lock && /tmp/hmg-lock/bin/pip install --quiet pip-tools
 	/tmp/hmg-lock/bin/pip-compile --strip-extras --allow-unsafe --no-header \
 	    --output-file environment.lock requirements.in
+
+# Executed notebooks and evaluation records (training runs and data stay); clean-data: the data too.
+clean:
+	rm -rf $(RUNS)/notebooks $(RUNS)/evaluation
 
 clean-data:
 	rm -rf $(RUNS)/clips $(RUNS)/data $(RUNS)/DATA_FINGERPRINT

@@ -242,7 +242,7 @@ CONVENTIONS = ("FID: squared Fréchet distance between Gaussians of GPT features
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Tables and plots from a scale's evaluation records: python -m hmg.metrics --scale default."""
+    """Tables and plots from a scale's seed-0 evaluation records: python -m hmg.metrics --scale default."""
     import argparse  # noqa: PLC0415
     import sys  # noqa: PLC0415
 
@@ -264,8 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         feature_model = model_from_checkpoint(paths.root / "models" / args.features)
         for split in ("train", "val"):
-            records = {m: load_records(evaluation / f"{m}-{split}.npz")[0] for m in args.models}
-            real = load_records(evaluation / f"expert-{split}.npz")[0]
+            records = {m: load_records(evaluation / f"{m}-s0-{split}.npz")[0] for m in args.models}
+            real = load_records(evaluation / f"expert-s0-{split}.npz")[0]
             where = "training" if split == "train" else "validation"
             save_figure(episode_lengths({**records, "expert": real}, f"Episode length on {where} behaviours",
                                         cap_s=real[0]["length"] * CONTROL_TIMESTEP if real else None),

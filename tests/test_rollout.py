@@ -112,7 +112,7 @@ def test_metrics_entry_point_writes_tables_and_plots(setup):
     for split, which in (("train", clips), ("val", val_clips)):
         for name, model in (("HMG", out / "s"), ("MoCapAct-Small", out / "zero.pt"), ("expert", None)):
             R.save_records(R.evaluate(model, which, paths.clips, cfg, progress=False),
-                           paths.root / "evaluation" / f"{name}-{split}.npz", {"model": name, "split": split, "seed": 0})
+                           paths.root / "evaluation" / f"{name}-s0-{split}.npz", {"model": name, "split": split, "seed": 0})
     assert M.main(["--scale", "smoke", "--runs", str(paths.root.parent), "--models", "HMG", "MoCapAct-Small",
                    "--features", str(out / "p"), "--margin", "1"]) == 0
     figures = paths.root / "figures"

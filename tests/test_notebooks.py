@@ -1,0 +1,60 @@
+"""The notebooks: one literal `parameters` cell, kernel python3, no stored outputs, and every one of them
+executed at smoke scale through papermill, in order, as `make figures SCALE=smoke` runs them."""
+import ast
+import json
+from pathlib import Path
+
+import papermill
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+DECLARED = {"scale", "runs", "seeds", "progress"}
+
+
+def parameters_cell(path):
+    cells = json.loads(path.read_text())["cells"]
+    tagged = [c for c in cells if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(tagged) == 1, f"{path.name}: expected one cell tagged 'parameters'"
+    return "".join(tagged[0]["source"])
+
+
+def test_notebook_hygiene():
+    assert [p.stem for p in NOTEBOOKS] == ["01_data", "02_pretrain", "03_models", "04_dataset_size",
+                                           "05_durability", "06_metrics", "07_qualitative"]
+    for path in NOTEBOOKS:
+        nb = json.loads(path.read_text())
+        assert nb["metadata"]["kernelspec"]["name"] == "python3", path.name
+        assert not any(c.get("outputs") for c in nb["cells"] if c["cell_type"] == "code"), path.name
+        names = set()
+        for node in ast.parse(parameters_cell(path)).body:  # literals only: papermill does not re-derive
+            assert isinstance(node, ast.Assign), f"{path.name}: only assignments in the parameters cell"
+            ast.literal_eval(node.value)
+            names |= {t.id for t in node.targets}
+        assert names == DECLARED, path.name
+
+
+def test_parameter_files_only_name_declared_notebook_parameters():
+    for params in (ROOT / "params").glob("*.yaml"):
+        section = (yaml.safe_load(params.read_text()) or {}).get("notebooks", {}) or {}
+        unknown = set(section) - DECLARED
+        assert not unknown, f"{params.name}: notebooks section names undeclared parameters {sorted(unknown)}"
+
+
+def test_every_notebook_runs_at_smoke_scale(tmp_path):
+    runs = tmp_path / "runs"
+    for path in NOTEBOOKS:
+        out = tmp_path / "executed" / path.name
+        out.parent.mkdir(exist_ok=True)
+        papermill.execute_notebook(str(path), str(out), kernel_name="python3", progress_bar=False,
+                                   parameters={"scale": "smoke", "runs": str(runs), "progress": False},
+                                   execution_timeout=600)
+    figures = runs / "smoke" / "figures"
+    for name in ("expert_quality.md", "humanoid.png", "models.md", "learning_curves.png", "dataset_size.png",
+                 "episode_lengths_val.png", "durability_train.md", "prediction_scores_val.tex",
+                 "qualitative_wave.png", "videos/wave-HMG.mp4"):
+        assert (figures / name).exists(), name
+    with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
+        papermill.execute_notebook(str(NOTEBOOKS[0]), str(tmp_path / "bad.ipynb"), kernel_name="python3",
+                                   progress_bar=False, parameters={"scale": "nonsense", "runs": str(runs)})
