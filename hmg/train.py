@@ -257,7 +257,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     last = out / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
-        if ckpt["train_config"] != asdict(cfg):
+        if not _same_run(ckpt["train_config"], asdict(cfg)):
             raise TrainingError(f"{last}: this directory holds a run with another configuration; "
                                 "choose another output directory or delete it")
         model.load_state_dict(ckpt["model"])
@@ -339,6 +339,14 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
         dist.barrier()
         dist.destroy_process_group()
     return final
+
+
+def _same_run(stored: dict, current: dict) -> bool:
+    """The same configuration, with paths compared as the files they name (relative or absolute)."""
+    def normal(config: dict) -> dict:
+        init = config.get("init")
+        return {**config, "init": str(Path(init).resolve()) if init else None}
+    return normal(stored) == normal(current)
 
 
 def _write_record(out: Path, record: dict) -> None:

@@ -127,6 +127,16 @@ def test_bad_input(tiny_runs, tmp_path, capsys):
                "--out", str(tmp_path / "nan")) == 2
     err = capsys.readouterr().err
     assert "loss is" in err and "last good checkpoint" in err
+    # The same run named with a relative path to its pretraining run is the same run.
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", "pre",
+                   "--out", str(tmp_path / "ft")) == 0
+        assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", str(tmp_path / "pre"),
+                   "--out", str(tmp_path / "ft")) == 0
+    finally:
+        os.chdir(cwd)
     # Same directory, other settings: refused rather than mixed.
     assert run(paths, "scratch", "--steps", "7", "--out", str(tmp_path / "act")) == 2
     assert "another configuration" in capsys.readouterr().err
