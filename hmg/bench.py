@@ -116,14 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--policy", default=None, help="a run directory with an action head, for the rollout benchmark")
     args = p.parse_args(argv)
     from hmg.bench_data import bench_reading  # noqa: PLC0415
-    from hmg.data import describe  # noqa: PLC0415
+    from hmg.data import clip_frames  # noqa: PLC0415
 
     result = {"collection": bench_collection(args.seconds)}
     data = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
     result["reading"] = bench_reading(data)
     if args.policy:
-        clips = {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data, check_episodes=False)}
-        result["rollout"] = bench_rollout(args.policy, data.parent.parent / "clips", clips)
+        result["rollout"] = bench_rollout(args.policy, data.parent.parent / "clips", clip_frames(data))
     print(json.dumps(result))
     return 0
 

@@ -117,6 +117,11 @@ def describe(data_dir: str | Path, clips: list[str] | None = None, check_episode
     return [describe_clip(p, check_episodes) for p in paths]
 
 
+def clip_frames(data_dir: str | Path, clips: list[str] | None = None) -> dict[str, int]:
+    """Clip id -> number of frames of its clip (the last snippet's end frame + 1)."""
+    return {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data_dir, clips, check_episodes=False)}
+
+
 def read_episode(path: str | Path, snippet: str, episode: int) -> tuple[np.ndarray, np.ndarray]:
     """Raw GPT observations (T+1, 206) and mean actions (T, 56), float32, of `<snippet>/<episode>`,
     columns chosen through the file's own `observable_indices` (so any layout works)."""

@@ -308,7 +308,7 @@ def load_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
 
 def main(argv: list[str] | None = None) -> int:
     from hmg.config import load_params  # noqa: PLC0415
-    from hmg.data import describe, read_split  # noqa: PLC0415
+    from hmg.data import clip_frames, read_split  # noqa: PLC0415
     from hmg.paths import RunPaths  # noqa: PLC0415
 
     p = argparse.ArgumentParser(prog="python -m hmg.rollout", description=__doc__.splitlines()[0])
@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         paths = RunPaths.for_scale(params.scale, args.runs)
         data_dir = paths.dataset("large")
         names = read_split(data_dir, args.split)
-        lengths = {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data_dir, names, check_episodes=False)}
+        lengths = clip_frames(data_dir, names)
         name = args.name or (Path(args.model).name if args.model else "expert")
         replays = plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None
         records = evaluate(args.model, lengths, paths.clips, cfg, progress=not args.quiet, episodes=replays)

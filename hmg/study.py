@@ -146,7 +146,7 @@ def evaluate_models(scale: str, names, seeds, splits=("train", "val"), runs: str
                     progress: bool = True) -> dict:
     """Motion-completion records of every (model, seed, split) and of the expert, reusing saved ones."""
     from hmg import rollout as R  # noqa: PLC0415
-    from hmg.data import describe, read_split  # noqa: PLC0415
+    from hmg.data import clip_frames, read_split  # noqa: PLC0415
 
     params, paths = load_params(scale), paths_of(scale, runs)
     cfg = R.RolloutConfig(**params.rollout)
@@ -154,8 +154,7 @@ def evaluate_models(scale: str, names, seeds, splits=("train", "val"), runs: str
     out = {}
     for split in splits:
         names_in_split = read_split(data_dir, split)
-        clips = {c.clip_id: max(s.end for s in c.snippets) + 1
-                 for c in describe(data_dir, names_in_split, check_episodes=False)}
+        clips = clip_frames(data_dir, names_in_split)
         jobs = [("expert", 0, None)] + [(n, s, run_dir(paths, *MODELS[n], seed=s)) for n in names for s in seeds]
         for name, seed, model in jobs:
             path = paths.root / "evaluation" / f"{name}-s{seed}-{split}.npz"
@@ -190,8 +189,10 @@ def dataset_size_figure(scale: str, records: dict, seeds, runs: str | None = Non
         m, (lo, hi) = stats(name)
         ax.axhline(m, ls=style, color="grey", label=f"{name} ({m:.2f} s)")
         ax.axhspan(lo, hi, color="grey", alpha=0.1)
-    ax.set(xlabel="share of the Small set used for fine-tuning", ylabel="mean episode length (s)",
-           xticks=xs, title=f"Dataset size, validation behaviours ({len(list(seeds))} seed(s), 95 % CI)")
+    cap = load_params(scale).rollout.get("max_steps", 500) * CONTROL_TIMESTEP
+    ax.axhline(cap, color="k", lw=0.8, alpha=0.5)
+    ax.set(xlabel="share of the Small set used for fine-tuning", ylabel="mean episode length (s)", xticks=xs,
+           ylim=(0, cap * 1.05), title=f"Dataset size, validation behaviours ({len(list(seeds))} seed(s), 95 % CI)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     save_figure(fig, paths_of(scale, runs).figures, "dataset_size")

@@ -7,7 +7,7 @@ import torch
 
 from hmg import rollout as R
 from hmg import train as T
-from hmg.data import describe, read_split
+from hmg.data import clip_frames, describe, read_split
 
 FAST = ["--preset", "nano", "--batch-size", "8", "--val-interval", "10", "--val-windows", "32",
         "--checkpoint-interval", "10", "--warmup", "2", "--obs-var-floor", "1e-4", "--quiet"]
@@ -24,8 +24,7 @@ def setup(tiny_runs, tmp_path_factory):
     ckpt["model"]["head.weight"].zero_()  # a policy that always outputs ctrl 0
     torch.save(ckpt, out / "zero.pt")
     data = paths.dataset("large")
-    clips = {c.clip_id: max(s.end for s in c.snippets) + 1
-             for c in describe(data, read_split(data, "train"), check_episodes=False)}
+    clips = clip_frames(data, read_split(data, "train"))
     return paths, out, clips
 
 
@@ -107,8 +106,7 @@ def test_metrics_entry_point_writes_tables_and_plots(setup):
     paths, out, clips = setup
     cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=100, batch_size=4, workers=2)
     val = paths.dataset("large")
-    val_clips = {c.clip_id: max(s.end for s in c.snippets) + 1
-                 for c in describe(val, read_split(val, "val"), check_episodes=False)}
+    val_clips = clip_frames(val, read_split(val, "val"))
     for split, which in (("train", clips), ("val", val_clips)):
         for name, model in (("HMG", out / "s"), ("MoCapAct-Small", out / "zero.pt"), ("expert", None)):
             R.save_records(R.evaluate(model, which, paths.clips, cfg, progress=False),
