@@ -14,7 +14,6 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import h5py
-import mujoco
 import numpy as np
 
 from hmg.balance import Statics

@@ -146,7 +146,7 @@ def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: floa
     qvel[-1] = qvel[-2] if n > 1 else 0.0
     qvel = 0.5 * (qvel + np.vstack([qvel[:1], qvel[:-1]]))  # central differences
     qacc = np.gradient(qvel, dt, axis=0) if n > 2 else np.zeros_like(qvel)
-    balanced, act, p = np.empty_like(qpos), np.empty((n, m.nu)), None
+    balanced, act = np.empty_like(qpos), np.empty((n, m.nu))
     for k in range(n):
         balanced[k], tau = statics.rebalance(qpos[k], qvel[k], qacc[k])
         act[k] = statics.servo_ctrl(balanced[k], tau)
