@@ -53,7 +53,7 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     figures = runs / "smoke" / "figures"
     for name in ("expert_quality.md", "humanoid.png", "models.md", "learning_curves.png", "dataset_size.png",
                  "episode_lengths_val.png", "durability_train.md", "prediction_scores_val.tex",
-                 "qualitative_wave.png", "videos/wave-HMG.mp4"):
+                 "qualitative_wave.png", "videos/wave-HMG.mp4", "REPORT.md"):
         assert (figures / name).exists(), name
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(str(NOTEBOOKS[0]), str(tmp_path / "bad.ipynb"), kernel_name="python3",
