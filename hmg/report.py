@@ -118,7 +118,8 @@ def write_report(scale: str, records: dict, seeds, directory, features_model=Non
         d = M.durability(by_model["HMG"], by_model["MoCapAct-Large"])
         ours = {"HMG": (d["a_longer"], d["a_longer_mean_s"]), "MoCapAct-Large": (d["b_longer"], d["b_longer_mean_s"])}
         for n, (count, diff) in PAPER_DURABILITY.items():
-            lines.append(f"| {n} | {count} | {diff:.3f} | {ours[n][0]} of {d['behaviours']} | {ours[n][1]:.3f} |")
+            gap = "–" if np.isnan(ours[n][1]) else f"{ours[n][1]:.3f}"
+            lines.append(f"| {n} | {count} | {diff:.3f} | {ours[n][0]} of {d['behaviours']} | {gap} |")
     verdicts = ["", "## The paper's claims", "", "| claim | our evidence | p | verdict |", "|---|---|---|---|"]
 
     def verdict(claim, evidence, p, supported):
@@ -163,7 +164,8 @@ def write_report(scale: str, records: dict, seeds, directory, features_model=Non
         lines.append("Our ADE/FDE are in radians over 56 joint angles and our FID is on our own GPT's features: "
                      "the paper does not state its units or feature network, so only the ordering is comparable.")
     text = "\n".join(lines + verdicts) + "\n\nA claim marked *not supported* is one that this run does not " \
-        "support at this scale; the paper's protocol saturates at 15 s here (see issue notes on calibration).\n"
+        "support at this scale; with one seed and a default training recipe that is not calibrated yet, the paper's protocol saturates at "
+        "the cap here.\n"
     path = directory / "REPORT.md"
     directory.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("REPORT.md.tmp")
