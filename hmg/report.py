@@ -163,9 +163,9 @@ def write_report(scale: str, records: dict, seeds, directory, features_model=Non
         lines.append("")
         lines.append("Our ADE/FDE are in radians over 56 joint angles and our FID is on our own GPT's features: "
                      "the paper does not state its units or feature network, so only the ordering is comparable.")
-    text = "\n".join(lines + verdicts) + "\n\nA claim marked *not supported* is one that this run does not " \
-        "support at this scale; with one seed and a default training recipe that is not calibrated yet, the paper's protocol saturates at "
-        "the cap here.\n"
+    text = "\n".join(lines + verdicts) + (
+        "\n\nA claim marked *not supported* is one that this run does not support at this scale; with one seed "
+        "and a default training recipe that is not calibrated yet, the paper's protocol saturates at the cap here.\n")
     path = directory / "REPORT.md"
     directory.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("REPORT.md.tmp")
