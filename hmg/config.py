@@ -51,7 +51,8 @@ class DataConfig:
             raise ValueError(f"data.duration: expected 0 < min <= max seconds, got {self.duration}")
 
 
-def _build(cls, section: dict, where: str):
+def build_config(cls, section: dict, where: str):
+    """A config dataclass from a YAML section: unknown keys are an error naming `where`; lists become tuples."""
     names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(section) - set(names))
     if unknown:
@@ -84,5 +85,5 @@ def load_params(scale_or_path: str) -> Params:
     if unknown:
         raise ValueError(f"{path}: train: unknown sections {unknown}; expected common, pretrain, finetune, scratch")
     return Params(scale=raw.get("scale", path.stem),
-                  data=_build(DataConfig, raw.get("data", {}), f"{path}: data"), train=train,
+                  data=build_config(DataConfig, raw.get("data", {}), f"{path}: data"), train=train,
                   rollout=raw.get("rollout", {}) or {})

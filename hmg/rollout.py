@@ -307,7 +307,7 @@ def load_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hmg.config import load_params  # noqa: PLC0415
+    from hmg.config import build_config, load_params  # noqa: PLC0415
     from hmg.data import clip_frames, read_split  # noqa: PLC0415
     from hmg.paths import RunPaths  # noqa: PLC0415
 
@@ -330,8 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         params = load_params(args.scale)
-        cfg = RolloutConfig(**{**params.rollout, **{k: v for k, v in vars(args).items()
-                                                   if k in RolloutConfig.__dataclass_fields__ and v is not None}})
+        cli = {k: v for k, v in vars(args).items() if k in RolloutConfig.__dataclass_fields__ and v is not None}
+        cfg = build_config(RolloutConfig, {**params.rollout, **cli}, f"params/{params.scale}.yaml rollout")
         paths = RunPaths.for_scale(params.scale, args.runs)
         data_dir = paths.dataset("large")
         names = read_split(data_dir, args.split)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from hmg.config import load_params
+from hmg.config import build_config, load_params
 from hmg.layout import ACT_DIM, CONTROL_TIMESTEP, GPT_OBSERVABLES
 from hmg.paths import RunPaths
 from hmg.plots import save_figure
@@ -149,7 +149,7 @@ def evaluate_models(scale: str, names, seeds, splits=("train", "val"), runs: str
     from hmg.data import clip_frames, read_split  # noqa: PLC0415
 
     params, paths = load_params(scale), paths_of(scale, runs)
-    cfg = R.RolloutConfig(**params.rollout)
+    cfg = build_config(R.RolloutConfig, params.rollout, f"params/{params.scale}.yaml rollout")
     data_dir = paths.dataset("large")
     out = {}
     for split in splits:

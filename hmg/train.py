@@ -380,15 +380,11 @@ def _wall(log_path: Path) -> float:
 # -- command line ---------------------------------------------------------------------------------------
 def config_from_params(regime: str, scale: str, overrides: dict) -> TrainConfig:
     """`params/<scale>.yaml`: train.common, then train.<regime>, then the command line."""
-    from hmg.config import load_params  # noqa: PLC0415
+    from hmg.config import build_config, load_params  # noqa: PLC0415
 
     section = load_params(scale).train
     values = {**section.get("common", {}), **section.get(regime, {}), **overrides, "regime": regime}
-    names = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(values) - set(names))
-    if unknown:
-        raise ValueError(f"params/{scale}.yaml train: unknown keys {unknown}; expected some of {sorted(names)}")
-    return TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    return build_config(TrainConfig, values, f"params/{scale}.yaml train")
 
 
 def _parser() -> argparse.ArgumentParser:
