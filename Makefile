@@ -12,15 +12,16 @@ DATA_SRC := $(addprefix hmg/,layout.py humanoid.py balance.py clips.py expert.py
 export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
-.PHONY: all help env test data pretrain models ablation durability metrics qualitative figures lab bench lock \
-        clean clean-data
+.PHONY: all help env test data pretrain models ablation durability metrics qualitative figures calibrate lab \
+        bench lock clean clean-data
 .DELETE_ON_ERROR:
 
 all: figures
 
 help:
 	@echo "make env | test | data | pretrain | models | ablation | durability | metrics | qualitative |"
-	@echo "     figures (all of the study) | lab (JupyterLab) | bench | lock | clean | clean-data"
+	@echo "     figures (all of the study) | calibrate (the recipe sweep) | lab (JupyterLab) | bench | lock |"
+	@echo "     clean | clean-data"
 	@echo "variables: SCALE=smoke|default|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
 
 env: $(ENV)
@@ -64,6 +65,10 @@ durability:  $(NB_DIR)/05_durability.ipynb
 metrics:     $(NB_DIR)/06_metrics.ipynb
 qualitative: $(NB_DIR)/07_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
+
+# The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
+calibrate: $(RUNS)/data/.done
+	$(PY) -m hmg.calibrate --scale $(SCALE)
 
 # JupyterLab on the notebooks (the same kernel and package).
 lab: $(ENV)

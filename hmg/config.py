@@ -64,11 +64,17 @@ def build_config(cls, section: dict, where: str):
 @dataclass(frozen=True)
 class Params:
     scale: str
+    path: str = ""
+    """The YAML file they were read from (named in error messages)."""
     data: DataConfig = field(default_factory=DataConfig)
     train: dict = field(default_factory=dict)
     """train.common, train.pretrain, train.finetune, train.scratch: TrainConfig fields (hmg.train)."""
     rollout: dict = field(default_factory=dict)
     """RolloutConfig fields (hmg.rollout)."""
+    study: dict = field(default_factory=dict)
+    """StudyConfig fields (hmg.study): seeds and the evaluation protocols."""
+    calibration: dict = field(default_factory=dict)
+    """The recipe sweep of hmg.calibrate: jobs, push, prompts, points (training overrides)."""
 
 
 def load_params(scale_or_path: str) -> Params:
@@ -84,6 +90,7 @@ def load_params(scale_or_path: str) -> Params:
     unknown = sorted(set(train) - {"common", "pretrain", "finetune", "scratch"})
     if unknown:
         raise ValueError(f"{path}: train: unknown sections {unknown}; expected common, pretrain, finetune, scratch")
-    return Params(scale=raw.get("scale", path.stem),
+    return Params(scale=raw.get("scale", path.stem), path=str(path),
                   data=build_config(DataConfig, raw.get("data", {}), f"{path}: data"), train=train,
-                  rollout=raw.get("rollout", {}) or {})
+                  rollout=raw.get("rollout", {}) or {}, study=raw.get("study", {}) or {},
+                  calibration=raw.get("calibration", {}) or {})

@@ -107,16 +107,49 @@ def displacement(joints: np.ndarray, reference: np.ndarray, prompt: int, horizon
 
 
 def aligned_displacement(records_by_model: dict[str, list[dict]], prompt: int = CONTEXT) -> dict[str, np.ndarray]:
-    """Per model, (episodes, 2) ADE/FDE with every episode cut to the steps that all models have."""
-    keyed = {m: {(r["clip"], r["episode"]): r for r in recs} for m, recs in records_by_model.items()}
+    """Per model, (episodes, 2) ADE/FDE with every episode cut to the steps that all models have on the
+    same prompt (the same behaviour and start; a model trained with several seeds has one episode per seed)."""
+    keyed = {m: {} for m in records_by_model}
+    for m, recs in records_by_model.items():
+        for r in recs:
+            keyed[m].setdefault((r["clip"], r["episode"]), []).append(r)
     common = sorted(set.intersection(*(set(k) for k in keyed.values())))
     out = {m: [] for m in keyed}
     for key in common:
-        horizon = min(len(keyed[m][key]["joints"]) - 1 for m in keyed)
+        horizon = min(len(r["joints"]) - 1 for m in keyed for r in keyed[m][key])
         for m in keyed:
-            r = keyed[m][key]
-            out[m].append(displacement(r["joints"], r["reference_joints"], prompt, horizon))
+            out[m] += [displacement(r["joints"], r["reference_joints"], prompt, horizon) for r in keyed[m][key]]
     return {m: np.array(v, dtype=np.float64).reshape(-1, 2) for m, v in out.items()}
+
+
+# -- continuation: does the policy go on with the prompted behaviour? ---------------------------------------
+JOINT_GROUPS = {"legs": ("femur", "tibia", "foot", "toes"), "spine": ("lowerback", "upperback", "thorax"),
+                "neck and head": ("neck", "head"),
+                "arms": ("clavicle", "humerus", "radius", "wrist", "hand", "fingers", "thumb")}
+
+
+def joint_groups(joint_names) -> dict[str, np.ndarray]:
+    """Indices of the 56 joints per body part, from the walker's joint names."""
+    groups = {g: np.array([i for i, n in enumerate(joint_names) if any(k in n for k in keys)])
+              for g, keys in JOINT_GROUPS.items()}
+    if sum(len(v) for v in groups.values()) != len(joint_names):
+        raise MetricError(f"joint groups cover {sum(len(v) for v in groups.values())} of {len(joint_names)} joints")
+    return groups
+
+
+def continuation_error(records: list[dict], steps: int, groups: dict[str, np.ndarray],
+                       prompt: int = CONTEXT) -> np.ndarray:
+    """(episodes, 1 + groups): mean |q - q_ref| (rad) over the `steps` control steps after the prompt,
+    over all joints and per group. An episode that ends earlier counts the steps it has (nan if none)."""
+    out = []
+    for r in records:
+        err = np.abs(np.asarray(r["joints"], np.float64) - np.asarray(r["reference_joints"], np.float64))
+        window = err[prompt + 1:prompt + 1 + steps]
+        if not len(window):
+            out.append([np.nan] * (1 + len(groups)))
+            continue
+        out.append([window.mean()] + [window[:, idx].mean() for idx in groups.values()])
+    return np.array(out, dtype=np.float64).reshape(-1, 1 + len(groups))
 
 
 # -- durability ---------------------------------------------------------------------------------------------
@@ -150,6 +183,38 @@ def bootstrap_ci(values, statistic=np.mean, n_resamples: int = 2000, level: floa
     stats = np.array([statistic(values[rng.integers(0, len(values), len(values))]) for _ in range(n_resamples)])
     alpha = (1 - level) / 2
     return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def seed_bootstrap_ci(per_seed, statistic=np.mean, n_resamples: int = 2000, level: float = 0.95, seed: int = 0):
+    """Two-level bootstrap: resample training seeds, then episodes within each, so that the interval
+    carries the spread between training runs as well as between episodes."""
+    groups = [np.asarray(g, dtype=np.float64)[np.isfinite(g)] for g in per_seed]
+    groups = [g for g in groups if len(g)]
+    if not groups:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    stats = []
+    for _ in range(n_resamples):
+        picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
+        stats.append(statistic(np.concatenate([g[rng.integers(0, len(g), len(g))] for g in picked])))
+    alpha = (1 - level) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def permutation_p(a, b, n: int = 10_000, seed: int = 0) -> float:
+    """Two-sided permutation test of a difference in means over episodes (for 0/1 outcomes this is
+    Fisher's exact test up to Monte-Carlo error)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    observed = abs(a.mean() - b.mean())
+    if observed == 0:
+        return 1.0
+    both, rng = np.concatenate([a, b]), np.random.default_rng(seed)
+    hits = 0
+    for _ in range(n // 1000):  # vectorised in blocks of 1000 permutations
+        perm = np.argsort(rng.random((1000, len(both))), axis=1)
+        hits += int(np.sum(np.abs(both[perm[:, :len(a)]].mean(1) - both[perm[:, len(a):]].mean(1)) >= observed - 1e-12))
+    return (hits + 1) / (n // 1000 * 1000 + 1)
 
 
 def mean_and_interval_over_seeds(per_seed, level: float = 0.95) -> tuple[float, float]:
@@ -241,48 +306,15 @@ CONVENTIONS = ("FID: squared Fréchet distance between Gaussians of GPT features
                "Euclidean distance of 200 random feature pairs, mean ± 95 % over 20 replications.")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Tables and plots from a scale's seed-0 evaluation records: python -m hmg.metrics --scale default."""
-    import argparse  # noqa: PLC0415
-    import sys  # noqa: PLC0415
-
-    from hmg.paths import RunPaths  # noqa: PLC0415
-    from hmg.plots import episode_lengths, save_figure  # noqa: PLC0415
-    from hmg.report import save_table  # noqa: PLC0415
-    from hmg.rollout import load_records  # noqa: PLC0415
-    from hmg.train import model_from_checkpoint  # noqa: PLC0415
-
-    p = argparse.ArgumentParser(prog="python -m hmg.metrics", description=main.__doc__)
-    p.add_argument("--scale", default="smoke")
-    p.add_argument("--runs", default=None)
-    p.add_argument("--models", nargs="+", default=["HMG", "MoCapAct-Large", "MoCapAct-Small", "HMG-quarter", "HMG-half"])
-    p.add_argument("--features", default="pretrain-large-s0", help="pretraining run whose middle block gives FID features")
-    p.add_argument("--margin", type=float, default=6.0)
-    args = p.parse_args(argv)
-    paths = RunPaths.for_scale(args.scale, args.runs)
-    evaluation = paths.root / "evaluation"
-    try:
-        feature_model = model_from_checkpoint(paths.root / "models" / args.features)
-        for split in ("train", "val"):
-            records = {m: load_records(evaluation / f"{m}-s0-{split}.npz")[0] for m in args.models}
-            real = load_records(evaluation / f"expert-s0-{split}.npz")[0]
-            where = "training" if split == "train" else "validation"
-            save_figure(episode_lengths({**records, "expert": real}, f"Episode length on {where} behaviours",
-                                        cap_s=real[0]["length"] * CONTROL_TIMESTEP if real else None),
-                        paths.figures, f"episode_lengths_{split}")
-            save_table(length_summary({**records, "expert": real}), paths.figures, f"episode_lengths_{split}",
-                       f"Episode lengths on {where} behaviours, scale `{args.scale}` (bootstrap 95 % CI over episodes).")
-            pairs = [(a, b) for a, b in PAPER_PAIRS if a in records and b in records]
-            save_table(durability_table(records, pairs, args.margin), paths.figures, f"durability_{split}",
-                       f"Motion generation durability on {where} behaviours, scale `{args.scale}`: behaviours "
-                       f"where one model's mean episode outlasts the other's by ≥ {args.margin:g} s.")
-            save_table(prediction_scores(records, real, feature_model), paths.figures, f"prediction_scores_{split}",
-                       f"Motion prediction scores on {where} behaviours, scale `{args.scale}`. {CONVENTIONS}")
-    except (FileNotFoundError, RuntimeError, MetricError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+# -- the stress protocol ----------------------------------------------------------------------------------------
+def survival_curve(records: list[dict], max_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(seconds, share of episodes not yet fallen) at every control step up to `max_steps`."""
+    steps = np.arange(max_steps + 1)
+    fell_at = np.array([r["length"] if r["fell"] else np.inf for r in records], dtype=np.float64)
+    alive = (fell_at[None, :] > steps[:, None]).mean(axis=1) if len(records) else np.full(len(steps), np.nan)
+    return steps * CONTROL_TIMESTEP, alive
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+def survived(records: list[dict]) -> np.ndarray:
+    """1 for an episode that did not fall before its cap, else 0."""
+    return np.array([0.0 if r["fell"] else 1.0 for r in records])

@@ -68,3 +68,28 @@ def episode_lengths(records_by_model: dict[str, list[dict]], title: str, cap_s: 
     ax.set(ylabel="episode length (s), prompt included", title=title)
     ax.grid(axis="y", alpha=0.3)
     return fig
+
+
+def survival_against_push(table, expert: str = "expert"):
+    """Survival after a push against its impulse, one line per model with its 95 % interval band."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for model, rows in table.groupby("model", sort=False):
+        style = {"color": "k", "ls": "--"} if model == expert else {}
+        line, = ax.plot(rows["impulse (N·s)"], rows["survival"], "o-", ms=3, label=model, **style)
+        ax.fill_between(rows["impulse (N·s)"], rows["low"], rows["high"], color=line.get_color(), alpha=0.12)
+    ax.set(xlabel="push on the pelvis at the prompt's end (N·s)", ylabel="share of episodes standing",
+           ylim=(-0.02, 1.02), title="Survival against push (95 % CI over seeds and episodes)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def survival_curves(curves: dict, title: str, expert: str = "expert"):
+    """Share of episodes not yet fallen against time; `curves` maps a model to (seconds, share)."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for model, (t, alive) in curves.items():
+        ax.plot(t, alive, label=model, **({"color": "k", "ls": "--"} if model == expert else {}))
+    ax.set(xlabel="time (s), prompt included", ylabel="share of episodes not fallen", ylim=(-0.02, 1.02), title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return fig

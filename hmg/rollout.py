@@ -4,7 +4,10 @@
 
 MoCapAct's protocol (reference/mocapact.md §4): a start frame drawn in the clip (or the clip start), 32
 prompt steps driven by the expert's clean action, then the policy. The policy's context is the last 32
-observations (a FIFO, as MoCapAct's GPTPolicy), its action the predicted mean clipped to [-1, 1]. The
+observations (a FIFO, as MoCapAct's GPTPolicy; fewer for a model with a shorter block), its action the
+predicted mean clipped to [-1, 1]. Two perturbations stress the policy after the prompt (both off in
+the paper's protocol): Gaussian execution noise on every action, and a horizontal push on the pelvis
+during the first policy step, its direction drawn per episode. The
 reference advances one frame per step and freezes at its last usable frame; an episode ends when a
 non-foot body touches the floor *and* the tracking error against the reference exceeds 0.3, or at 500
 steps (15 s) counted with the prompt. Episodes step in lock-step with one batched GPT forward per
@@ -44,6 +47,10 @@ class RolloutConfig:
     """Dropout on at evaluation (MoCapAct's --nodeterministic)."""
     batch_size: int = 16
     """Episodes stepped in lock-step by one process."""
+    noise: float = 0.0
+    """Std of the Gaussian noise added to every executed action after the prompt (then clipped)."""
+    push: float = 0.0
+    """Impulse in N·s on the pelvis, horizontal, spread over the first policy step."""
     seed: int = 0
     workers: int = 2
 
@@ -52,6 +59,8 @@ class RolloutConfig:
             raise ValueError(f"start {self.start!r}: expected random or clip_start")
         if not 0 < self.prompt_steps < self.max_steps:
             raise ValueError(f"expected 0 < prompt_steps ({self.prompt_steps}) < max_steps ({self.max_steps})")
+        if self.noise < 0 or self.push < 0:
+            raise ValueError(f"noise ({self.noise}) and push ({self.push}) must be >= 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,10 +136,12 @@ class Policy:
             raise ValueError(f"{checkpoint}: the model has an {self.model.head_kind} head; a policy needs an "
                              "action head (a fine-tuned or from-scratch run, not a pretraining run)")
         self.model.train(dropout)
+        self.context = self.model.config.block_size
+        """Observations the model sees: the last `context` of the episode."""
 
     @torch.no_grad()
     def act(self, contexts: np.ndarray) -> np.ndarray:
-        """Actions for (B, t, 206) contexts (t <= 32): the prediction at the last step, clipped."""
+        """Actions for (B, t, 206) contexts (t <= context): the prediction at the last step, clipped."""
         out = self.model.forward_last(torch.from_numpy(contexts))
         return np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
 
@@ -186,6 +197,10 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
             qvel[:6], qvel[h.dof_idx] = e.replay.qvel[:6], e.replay.qvel[6:]
             h.set_state(d, qpos, qvel, e.replay.act)
     n = len(episodes)
+    # Perturbations draw from their own per-episode stream, so they do not depend on the batching.
+    perturb = [np.random.default_rng([cfg.seed, zlib.crc32(e.clip.encode()), e.index, 1]) for e in episodes]
+    pushes = [cfg.push / (CONTROL_TIMESTEP) * np.r_[np.cos(a), np.sin(a)]
+              for a in (rng.uniform(0, 2 * np.pi) for rng in perturb)]
     obs = [[h.gpt_observation(d)] for d in datas]
     qpos = [[d.qpos.copy()] for d in datas]
     length = np.zeros(n, dtype=np.int64)
@@ -199,11 +214,18 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
             actions = [episodes[i].replay.actions[step] if step < cfg.prompt_steps and episodes[i].replay
                        else tracked[i].expert.label(datas[i], episodes[i].start + step) for i in idx]
         else:
-            contexts = np.stack([np.asarray(obs[i][-CONTEXT:], dtype=np.float32) for i in idx])
+            contexts = np.stack([np.asarray(obs[i][-policy.context:], dtype=np.float32) for i in idx])
             actions = policy.act(contexts)
         for i, a in zip(idx, actions):
             d, t = datas[i], tracked[i]
+            if step >= cfg.prompt_steps and cfg.noise:
+                a = np.clip(a + cfg.noise * perturb[i].standard_normal(len(a)), -1.0, 1.0)
+            pushed = step == cfg.prompt_steps and cfg.push > 0
+            if pushed:
+                d.xfrc_applied[h.root_body, :2] = pushes[i]
             h.step(d, a)
+            if pushed:
+                d.xfrc_applied[h.root_body] = 0.0
             obs[i].append(h.gpt_observation(d))
             qpos[i].append(d.qpos.copy())
             length[i] = step + 1
@@ -256,8 +278,9 @@ def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_
         if missing:
             raise FileNotFoundError(f"{clips_dir}: no expert reference for clips {missing}")
         episodes = plan_episodes(clips, cfg)
-    jobs = [(episodes[i:i + cfg.batch_size], cfg, b)
-            for b, i in enumerate(range(0, len(episodes), cfg.batch_size))]
+    # Batches of at most batch_size, as even as the workers allow (results do not depend on batching).
+    size = max(1, min(cfg.batch_size, -(-len(episodes) // max(1, cfg.workers))))
+    jobs = [(episodes[i:i + size], cfg, b) for b, i in enumerate(range(0, len(episodes), size))]
     init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
     with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=_init_worker, initargs=init) as pool:
         batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc="episodes", unit="batch",
@@ -275,8 +298,8 @@ def save_records(records: list[dict], path: str | os.PathLike, meta: dict, confi
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rows = np.array([len(r["observations"]) for r in records], dtype=np.int64)
-    arrays = {k: np.concatenate([r[k] for r in records]) for k in RAGGED}
+    rows = np.array([len(r["joints"]) for r in records], dtype=np.int64)
+    arrays = {k: np.concatenate([r[k] for r in records]) for k in RAGGED if k in records[0]}
     table = pd.DataFrame([{k: v for k, v in r.items() if k not in RAGGED} for r in records])
     for k, v in meta.items():
         table.insert(0, k, v)
@@ -291,6 +314,11 @@ def save_records(records: list[dict], path: str | os.PathLike, meta: dict, confi
     return path
 
 
+def load_meta(path: str | os.PathLike) -> dict:
+    with np.load(path) as z:
+        return json.loads(str(z["meta"]))
+
+
 def load_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
     import pandas as pd  # noqa: PLC0415
     from io import StringIO  # noqa: PLC0415
@@ -298,11 +326,11 @@ def load_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
     with np.load(path) as z:
         offsets, meta = z["offsets"], json.loads(str(z["meta"]))
         table = pd.read_json(StringIO(str(z["table"])))
-        arrays = {k: z[k] for k in RAGGED}
+        arrays = {k: z[k] for k in RAGGED if k in z}
     records = []
     for i, row in enumerate(table.to_dict("records")):
         a, b = offsets[i], offsets[i + 1]
-        records.append({**row, **{k: arrays[k][a:b] for k in RAGGED}})
+        records.append({**row, **{k: v[a:b] for k, v in arrays.items()}})
     return records, meta
 
 
@@ -322,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true")
     for field in ("episodes_per_clip", "max_steps", "batch_size", "seed", "workers"):
         p.add_argument(f"--{field.replace('_', '-')}", dest=field, type=int, default=None)
+    for field in ("noise", "push"):
+        p.add_argument(f"--{field}", type=float, default=None)
     p.add_argument("--start", default=None, choices=("random", "clip_start"))
     p.add_argument("--prompt", default="expert", choices=("expert", "replay"),
                    help="expert: the clip's expert drives the prompt; replay: a start-rollout's recorded "
@@ -331,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = load_params(args.scale)
         cli = {k: v for k, v in vars(args).items() if k in RolloutConfig.__dataclass_fields__ and v is not None}
-        cfg = build_config(RolloutConfig, {**params.rollout, **cli}, f"params/{params.scale}.yaml rollout")
+        cfg = build_config(RolloutConfig, {**params.rollout, **cli}, f"{params.path} rollout")
         paths = RunPaths.for_scale(params.scale, args.runs)
         data_dir = paths.dataset("large")
         names = read_split(data_dir, args.split)

@@ -2,6 +2,8 @@
 outputs exist, and writes its tables and figures into the scale's figures directory."""
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,24 +15,86 @@ from hmg.paths import RunPaths
 from hmg.plots import save_figure
 from hmg.report import save_table
 
-# The paper's models: name -> (regime, training set, fraction of the set).
+# The paper's models and ours: name -> how it is trained (hmg.train's regime, data, fraction, context).
+@dataclass(frozen=True)
+class ModelSpec:
+    regime: str
+    data: str
+    fraction: float = 1.0
+    context: int | None = None
+    """1: the memoryless baseline (the same GPT, one observation of context)."""
+
+
 MODELS = {
-    "HMG": ("finetune", "small", 1.0),
-    "MoCapAct-Large": ("scratch", "large", 1.0),
-    "MoCapAct-Small": ("scratch", "small", 1.0),
-    "HMG-quarter": ("finetune", "small", 0.25),
-    "HMG-half": ("finetune", "small", 0.5),
+    "HMG": ModelSpec("finetune", "small"),
+    "MoCapAct-Large": ModelSpec("scratch", "large"),
+    "MoCapAct-Small": ModelSpec("scratch", "small"),
+    "HMG-quarter": ModelSpec("finetune", "small", 0.25),
+    "HMG-half": ModelSpec("finetune", "small", 0.5),
+    "Memoryless-Large": ModelSpec("scratch", "large", context=1),
 }
-PRETRAIN = ("pretrain", "large", 1.0)
+MAIN = ("HMG", "MoCapAct-Large", "MoCapAct-Small")
+PRETRAIN = ModelSpec("pretrain", "large")
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """`params/<scale>.yaml` study: seeds, training parallelism, and the evaluation protocols."""
+    seeds: tuple[int, ...] = (0,)
+    """Training seeds of HMG, MoCapAct-Large and MoCapAct-Small (one pretraining run serves all)."""
+    ablation_seeds: tuple[int, ...] = (0,)
+    """Training seeds of HMG on 1/4 and 1/2 of Small and of the memoryless baseline."""
+    jobs: int = 1
+    """Training runs at once, each with train.threads torch threads."""
+    train_prompts: int = 2
+    """The paper's protocol: episodes per training behaviour and model (prompt start frames)."""
+    val_prompts: int = 2
+    """... per validation behaviour and model."""
+    pushes: tuple[float, ...] = ()
+    """Stress protocol: pelvis impulses (N·s) at the prompt's end; empty: no push protocol."""
+    push_seconds: float = 3.0
+    """Survival is counted this long after the push."""
+    long_seconds: float = 0.0
+    """Stress protocol: a long horizon (s, prompt included) with execution noise; 0: none."""
+    long_noise: float = 0.1
+    long_splits: tuple[str, ...] = ("val",)
+    """Behaviours of the long-horizon condition (its episodes are long: validation behaviours only by default)."""
+    stress_prompts: int = 1
+    """Episodes per behaviour in the stress protocols (the pushes: every behaviour)."""
+    continuation_seconds: float = 3.0
+    """The continuation metric: joint error to the reference over this long after the prompt."""
+
+    def seeds_of(self, name: str, seeds=None) -> tuple[int, ...]:
+        if name in MAIN:
+            return tuple(seeds) if seeds is not None else self.seeds
+        return self.ablation_seeds
+
+
+def study_config(scale: str) -> StudyConfig:
+    params = load_params(scale)
+    return build_config(StudyConfig, params.study, f"{params.path} study")
 
 
 def paths_of(scale: str, runs: str | None = None) -> RunPaths:
     return RunPaths.for_scale(load_params(scale).scale, runs)
 
 
-def run_dir(paths: RunPaths, regime: str, data: str, fraction: float, seed: int) -> Path:
-    frac = "" if fraction == 1 else f"-f{fraction:g}"
-    return paths.root / "models" / f"{regime}-{data}{frac}-s{seed}"
+def train_config(scale: str, spec: ModelSpec, seed: int, paths: RunPaths):
+    """The hmg.train configuration of a model: the scale's parameters, then the model's own."""
+    from hmg.train import config_from_params  # noqa: PLC0415
+
+    overrides = {"data": spec.data, "fraction": spec.fraction, "seed": seed}
+    if spec.context is not None:
+        overrides["context"] = spec.context
+    if spec.regime == "finetune":
+        overrides["init"] = str(run_dir(paths, PRETRAIN, 0))
+    return config_from_params(spec.regime, scale, overrides)
+
+
+def run_dir(paths: RunPaths, spec: ModelSpec, seed: int) -> Path:
+    frac = "" if spec.fraction == 1 else f"-f{spec.fraction:g}"
+    ctx = "" if spec.context is None else f"-c{spec.context}"
+    return paths.root / "models" / f"{spec.regime}-{spec.data}{frac}{ctx}-s{seed}"
 
 
 # -- 01 data --------------------------------------------------------------------------------------------
@@ -91,35 +155,55 @@ def humanoid_picture(scale: str, runs: str | None = None, width: int = 480, heig
 
 
 # -- 02, 03, 04 training ------------------------------------------------------------------------------------
-def train_model(scale: str, regime: str, data: str, fraction: float = 1.0, seed: int = 0,
-                runs: str | None = None, progress: bool = True) -> dict:
+def train_model(scale: str, spec: ModelSpec, seed: int = 0, runs: str | None = None, progress: bool = True) -> dict:
     """One run of hmg.train with the scale's parameters (resumes, or returns a finished run's record)."""
-    from hmg.train import config_from_params, train  # noqa: PLC0415
+    from hmg.train import train  # noqa: PLC0415
 
     paths = paths_of(scale, runs)
-    overrides = {"data": data, "fraction": fraction, "seed": seed}
-    if regime == "finetune":
-        overrides["init"] = str(run_dir(paths, *PRETRAIN, seed=0))
-    cfg = config_from_params(regime, scale, overrides)
-    return train(cfg, run_dir(paths, regime, data, fraction, seed), paths, progress)
+    return train(train_config(scale, spec, seed, paths), run_dir(paths, spec, seed), paths, progress)
 
 
-def train_models(scale: str, names, seeds, runs: str | None = None, progress: bool = True) -> list[dict]:
-    return [{"model": n, "seed": s, **train_model(scale, *MODELS[n], seed=s, runs=runs, progress=progress)}
-            for n in names for s in seeds]
+def train_models(scale: str, names, seeds=None, runs: str | None = None, progress: bool = True) -> list[dict]:
+    """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (the pretraining
+    run first where a fine-tuned model needs it). Finished runs are only read."""
+    study = study_config(scale)
+    jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
+    if any(MODELS[n].regime == "finetune" for n, _ in jobs):
+        train_model(scale, PRETRAIN, 0, runs, progress)
+    run_bars = progress and study.jobs <= 1  # parallel runs: one bar over the runs instead
+    results = in_parallel(train_model, [(scale, MODELS[n], s, runs, run_bars) for n, s in jobs], study.jobs,
+                          f"training runs ({study.jobs} at a time)", progress)
+    return [{"model": n, "seed": s, **r} for (n, s), r in zip(jobs, results)]
 
 
-def models_table(scale: str, names, seeds, runs: str | None = None) -> pd.DataFrame:
+def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: bool = True) -> list:
+    """fn(*args) for each args, `jobs` processes at a time (in this process for jobs <= 1), in order."""
+    from tqdm.auto import tqdm  # noqa: PLC0415
+
+    if jobs <= 1:
+        return [fn(*args) for args in tqdm(arg_tuples, desc=desc, disable=not progress)]
+    import multiprocessing as mp  # noqa: PLC0415
+
+    # spawn, not fork: a forked child would inherit the parent's torch thread pool
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(fn, *args) for args in arg_tuples]
+        return [f.result() for f in tqdm(futures, desc=desc, disable=not progress)]
+
+
+def models_table(scale: str, names, seeds=None, runs: str | None = None) -> pd.DataFrame:
     """The "Models used for evaluation" table, from the runs' own configurations and records."""
     import json  # noqa: PLC0415
 
-    paths = paths_of(scale, runs)
+    paths, study = paths_of(scale, runs), study_config(scale)
     rows = []
-    for name, (regime, data, fraction) in [("pretrain", PRETRAIN), *((n, MODELS[n]) for n in names)]:
-        for seed in ([0] if name == "pretrain" else seeds):
-            d = run_dir(paths, regime, data, fraction, seed)
+    for name, spec in [("pretrain", PRETRAIN), *((n, MODELS[n]) for n in names)]:
+        for seed in ((0,) if name == "pretrain" else study.seeds_of(name, seeds)):
+            d = run_dir(paths, spec, seed)
             config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
-            rows.append({"model": name, "seed": seed, "regime": regime, "data": f"{data} x {fraction:g}",
+            train = config["train"]
+            rows.append({"model": name, "seed": seed, "regime": spec.regime, "data": f"{spec.data} x {spec.fraction:g}",
+                         "context": config["model"]["block_size"], "lr": train["lr"],
+                         "dropout": config["model"]["dropout"],
                          "training windows": config["train_windows"], "parameters": record["parameters"],
                          "steps": record["steps"], "best val MSE": record["best_val_mse"],
                          "training time (min)": record["wall_s"] / 60})
@@ -134,51 +218,99 @@ def learning_curves_figure(scale: str, names, seed: int = 0, runs: str | None = 
     from hmg.plots import learning_curves  # noqa: PLC0415
 
     paths = paths_of(scale, runs)
-    runs_by_label = {"pretrain (Large observations)": run_dir(paths, *PRETRAIN, seed=0),
-                     **{n: run_dir(paths, *MODELS[n], seed=seed) for n in names}}
+    runs_by_label = {"pretrain (Large observations)": run_dir(paths, PRETRAIN, 0),
+                     **{n: run_dir(paths, MODELS[n], seed) for n in names}}
     fig = learning_curves(runs_by_label)
     save_figure(fig, paths.figures, "learning_curves")
     return fig
 
 
 # -- 04, 05, 06 evaluation ------------------------------------------------------------------------------------
-def evaluate_models(scale: str, names, seeds, splits=("train", "val"), runs: str | None = None,
-                    progress: bool = True) -> dict:
-    """Motion-completion records of every (model, seed, split) and of the expert, reusing saved ones."""
-    from hmg import rollout as R  # noqa: PLC0415
-    from hmg.data import clip_frames, read_split  # noqa: PLC0415
+def _evaluate(scale: str, names, seeds, runs, progress, condition: str, clips_of_split, overrides: dict,
+              keep=None) -> dict:
+    """Records of the expert and of every (model, seed) under one protocol, keyed (name, seed, condition).
+    Saved records are reused while their protocol and the model's training record are unchanged."""
+    import json  # noqa: PLC0415
 
-    params, paths = load_params(scale), paths_of(scale, runs)
-    cfg = build_config(R.RolloutConfig, params.rollout, f"params/{params.scale}.yaml rollout")
-    data_dir = paths.dataset("large")
+    from hmg import rollout as R  # noqa: PLC0415
+
+    params, paths, study = load_params(scale), paths_of(scale, runs), study_config(scale)
+    cfg = build_config(R.RolloutConfig, {**params.rollout, **overrides}, f"{params.path} rollout")
+    jobs = [("expert", 0, None)] + [(n, s, run_dir(paths, MODELS[n], s)) for n in names for s in study.seeds_of(n, seeds)]
     out = {}
-    for split in splits:
-        names_in_split = read_split(data_dir, split)
-        clips = clip_frames(data_dir, names_in_split)
-        jobs = [("expert", 0, None)] + [(n, s, run_dir(paths, *MODELS[n], seed=s)) for n in names for s in seeds]
-        for name, seed, model in jobs:
-            path = paths.root / "evaluation" / f"{name}-s{seed}-{split}.npz"
-            if not path.exists():
-                records = R.evaluate(model, clips, paths.clips, cfg, progress=progress)
-                R.save_records(records, path, {"model": name, "split": split, "seed": seed})
-            out[(name, seed, split)] = R.load_records(path)[0]
+    for name, seed, model in jobs:
+        path = paths.root / "evaluation" / f"{name}-s{seed}-{condition}.npz"
+        config = {"protocol": asdict(cfg),
+                  "trained": None if model is None else json.loads((model / "record.json").read_text())}
+        if not (path.exists() and R.load_meta(path).get("config") == config):
+            records = R.evaluate(model, clips_of_split, paths.clips, cfg, progress=progress)
+            if keep is not None:
+                records = [{k: v for k, v in r.items() if k not in R.RAGGED or k in keep} for r in records]
+            R.save_records(records, path, {"model": name, "seed": seed, "condition": condition}, config)
+        out[(name, seed, condition)] = R.load_records(path)[0]
     return out
 
 
-def pooled(records: dict, name: str, split: str) -> list[dict]:
-    """All seeds' episodes of a model on a split."""
-    return [r for (n, _, s), recs in records.items() if n == name and s == split for r in recs]
+def clips_of(scale: str, runs, splits) -> dict[str, int]:
+    """Frame counts of the behaviours of `splits`."""
+    from hmg.data import clip_frames, read_split  # noqa: PLC0415
+
+    data_dir = paths_of(scale, runs).dataset("large")
+    return clip_frames(data_dir, [c for split in splits for c in read_split(data_dir, split)])
 
 
-def dataset_size_figure(scale: str, records: dict, seeds, runs: str | None = None):
+def evaluate_models(scale: str, names, seeds=None, splits=("train", "val"), runs: str | None = None,
+                    progress: bool = True) -> dict:
+    """The paper's protocol: records of every (model, seed, split) and of the expert, keyed
+    (name, seed, split); `study.train_prompts` / `val_prompts` episodes per behaviour."""
+    study, out = study_config(scale), {}
+    for split in splits:
+        prompts = study.train_prompts if split == "train" else study.val_prompts
+        out.update(_evaluate(scale, names, seeds, runs, progress, split, clips_of(scale, runs, [split]),
+                             {"episodes_per_clip": prompts}))
+    return out
+
+
+def stress_conditions(scale: str) -> dict[str, dict]:
+    """The stress protocol's conditions: name -> rollout overrides."""
+    study = study_config(scale)
+    prompt = load_params(scale).rollout.get("prompt_steps", 32)
+    base = {"episodes_per_clip": study.stress_prompts}
+    out = {f"push{p:g}": {**base, "push": float(p), "max_steps": prompt + round(study.push_seconds / CONTROL_TIMESTEP)}
+           for p in study.pushes}
+    if study.long_seconds:
+        out["long"] = {**base, "noise": study.long_noise, "max_steps": round(study.long_seconds / CONTROL_TIMESTEP)}
+    return out
+
+
+def evaluate_stress(scale: str, names, seeds=None, runs: str | None = None, progress: bool = True) -> dict:
+    """The stress protocol's records, keyed (name, seed, condition); only the joint angles are kept."""
+    study, out = study_config(scale), {}
+    for condition, overrides in stress_conditions(scale).items():
+        clips = clips_of(scale, runs, study.long_splits if condition == "long" else ("train", "val"))
+        out.update(_evaluate(scale, names, seeds, runs, progress, condition, clips, overrides, keep=("joints",)))
+    return out
+
+
+def pooled(records: dict, name: str, condition: str) -> list[dict]:
+    """All seeds' episodes of a model under a condition (a split of the paper's protocol, or a stress one)."""
+    return [r for (n, _, c), recs in records.items() if n == name and c == condition for r in recs]
+
+
+def per_seed(records: dict, name: str, condition: str) -> list[list[dict]]:
+    return [recs for (n, _, c), recs in sorted(records.items(), key=lambda kv: kv[0][1])
+            if n == name and c == condition]
+
+
+def dataset_size_figure(scale: str, records: dict, runs: str | None = None):
     """Mean episode length on validation behaviours against the share of Small (the paper's Fig. 4)."""
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    from hmg.metrics import bootstrap_ci  # noqa: PLC0415
 
     def stats(name):
-        seconds = np.array([r["length"] for r in pooled(records, name, "val")]) * CONTROL_TIMESTEP
-        return seconds.mean(), bootstrap_ci(seconds)
+        mean, lo, hi = interval([np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP
+                                  for recs in per_seed(records, name, "val")])
+        return mean, (lo, hi)
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
     xs, names = [0.25, 0.5, 1.0], ["HMG-quarter", "HMG-half", "HMG"]
@@ -192,11 +324,95 @@ def dataset_size_figure(scale: str, records: dict, seeds, runs: str | None = Non
     cap = load_params(scale).rollout.get("max_steps", 500) * CONTROL_TIMESTEP
     ax.axhline(cap, color="k", lw=0.8, alpha=0.5)
     ax.set(xlabel="share of the Small set used for fine-tuning", ylabel="mean episode length (s)", xticks=xs,
-           ylim=(0, cap * 1.05), title=f"Dataset size, validation behaviours ({len(list(seeds))} seed(s), 95 % CI)")
+           ylim=(0, cap * 1.05), title="Dataset size, validation behaviours (95 % CI over seeds and episodes)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     save_figure(fig, paths_of(scale, runs).figures, "dataset_size")
     return fig
+
+
+def interval(groups) -> tuple[float, float, float]:
+    """(mean over all values, 95 % interval resampling seeds then values) of per-seed value arrays."""
+    from hmg.metrics import seed_bootstrap_ci  # noqa: PLC0415
+
+    values = np.concatenate(groups) if groups else np.array([])
+    return (float(np.nanmean(values)) if len(values) else np.nan, *seed_bootstrap_ci(groups))
+
+
+def stress_figures(scale: str, records: dict, names, runs: str | None = None) -> dict[str, pd.DataFrame]:
+    """The stress protocol's tables and figures: survival against push, and survival over the long
+    horizon with execution noise; the expert is the reference. Intervals resample seeds, then episodes."""
+    from hmg import metrics as M  # noqa: PLC0415
+    from hmg.plots import survival_against_push, survival_curves  # noqa: PLC0415
+
+    study, paths = study_config(scale), paths_of(scale, runs)
+    models, out = ["expert", *names], {}
+    if study.pushes:
+        rows = []
+        for push in study.pushes:
+            for m in models:
+                groups = [M.survived(recs) for recs in per_seed(records, m, f"push{push:g}")]
+                if not groups:
+                    continue
+                mean, lo, hi = interval(groups)
+                rows.append({"model": m, "impulse (N·s)": push, "seeds": len(groups),
+                             "episodes": sum(map(len, groups)), "survival": mean, "low": lo, "high": hi})
+        out["push"] = pd.DataFrame(rows)
+        save_table(out["push"], paths.figures, "stress_push",
+                   f"Stress protocol, scale `{scale}`: share of episodes still standing {study.push_seconds:g} s after "
+                   "a horizontal push on the pelvis at the prompt's end, every behaviour, 95 % interval over "
+                   "seeds and episodes (the paper has no such protocol).")
+        save_figure(survival_against_push(out["push"]), paths.figures, "stress_push")
+    if study.long_seconds:
+        max_steps = round(study.long_seconds / CONTROL_TIMESTEP)
+        rows, curves = [], {}
+        for m in models:
+            groups = [M.survived(recs) for recs in per_seed(records, m, "long")]
+            if not groups:
+                continue
+            seconds = [np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP for recs in per_seed(records, m, "long")]
+            mean, lo, hi = interval(groups)
+            t_mean, t_lo, t_hi = interval(seconds)
+            rows.append({"model": m, "seeds": len(groups), "episodes": sum(map(len, groups)),
+                         f"survived {study.long_seconds:g} s": mean, "low": lo, "high": hi,
+                         "mean length (s)": t_mean, "length low": t_lo, "length high": t_hi})
+            curves[m] = M.survival_curve(pooled(records, m, "long"), max_steps)
+        out["long"] = pd.DataFrame(rows)
+        save_table(out["long"], paths.figures, "stress_long",
+                   f"Stress protocol, scale `{scale}`: {study.long_seconds:g}-s episodes with execution noise "
+                   f"σ = {study.long_noise:g} after the prompt, {' and '.join(study.long_splits)} behaviours, 95 % "
+                   "intervals over seeds and episodes.")
+        save_figure(survival_curves(curves, f"Survival over {study.long_seconds:g} s, execution noise σ = "
+                                    f"{study.long_noise:g}"), paths.figures, "stress_long")
+    return out
+
+
+def continuation_table(scale: str, records: dict, names, split: str = "val", runs: str | None = None) -> pd.DataFrame:
+    """Joint-angle error to the reference over the first seconds after the prompt, over all joints and per
+    body part, per model with 95 % intervals over seeds and episodes: does the policy continue the
+    prompted behaviour? The expert (Real) is the floor."""
+    from hmg import metrics as M  # noqa: PLC0415
+    from hmg.humanoid import Humanoid  # noqa: PLC0415
+
+    study, paths = study_config(scale), paths_of(scale, runs)
+    groups = M.joint_groups(Humanoid().joint_names)
+    steps = round(study.continuation_seconds / CONTROL_TIMESTEP)
+    rows = []
+    for m in ["expert", *names]:
+        errors = [M.continuation_error(recs, steps, groups) for recs in per_seed(records, m, split)]
+        row = {"model": "Real (expert)" if m == "expert" else m, "seeds": len(errors),
+               "episodes": sum(map(len, errors))}
+        for j, part in enumerate(["all joints", *groups]):
+            mean, lo, hi = interval([e[:, j] for e in errors])
+            row[f"{part} (rad)"], row[f"{part} 95% CI"] = mean, f"[{lo:.4f}, {hi:.4f}]"
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    save_table(table, paths.figures, f"continuation_{split}",
+               f"Continuation, scale `{scale}`: mean |q − q_ref| over the 56 joint angles and per body part in the "
+               f"first {study.continuation_seconds:g} s after the prompt ({'validation' if split == 'val' else 'training'} "
+               "behaviours), 95 % intervals over seeds and episodes. Memoryless-Large is the same GPT trained on "
+               "Large with a context of one observation.")
+    return table
 
 
 # -- 07 qualitative ---------------------------------------------------------------------------------------------

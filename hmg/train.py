@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from hmg.data import WindowDataset, build_cache, normalisation_stats, read_split
+from hmg.layout import CONTEXT
 from hmg.model import GPT, GPTConfig, preset
 from hmg.paths import RunPaths
 
@@ -55,6 +56,9 @@ class TrainConfig:
     preset: str = "micro"
     dropout: float | None = None
     """Overrides the preset's dropout (MoCapAct: 0.1)."""
+    context: int | None = None
+    """Overrides the preset's block size; 1 is the memoryless baseline (each window is cut into
+    single observations, so the same data and network see no history)."""
     freeze: str = "none"
     """finetune: none, trunk, or all-but-last-K."""
     loss: str = "mse"
@@ -92,7 +96,10 @@ class TrainConfig:
                   (self.steps > 0 and self.batch_size > 0, "steps and batch_size must be positive"),
                   (self.regime != "finetune" or self.init, "finetune needs --init (a pretraining run)"),
                   (self.regime == "finetune" or self.freeze == "none", "freeze applies to finetune only"),
-                  (self.regime != "pretrain" or self.loss == "mse", "pretraining uses the mse loss")]
+                  (self.regime != "pretrain" or self.loss == "mse", "pretraining uses the mse loss"),
+                  (self.context is None or (self.context > 0 and CONTEXT % self.context == 0),
+                   f"context {self.context}: expected a divisor of the {CONTEXT}-step windows"),
+                  (self.regime != "finetune" or self.context is None, "finetune keeps the pretrained context")]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
@@ -103,7 +110,8 @@ class TrainConfig:
 
     def run_name(self) -> str:
         frac = "" if self.fraction == 1 else f"-f{self.fraction:g}"
-        return f"{self.regime}-{Path(self.data).name}{frac}-s{self.seed}"
+        ctx = "" if self.context is None else f"-c{self.context}"
+        return f"{self.regime}-{Path(self.data).name}{frac}{ctx}-s{self.seed}"
 
 
 # -- distributed ---------------------------------------------------------------------------------
@@ -152,6 +160,8 @@ def loss_fn(forward, normalise, cfg: TrainConfig, obs: torch.Tensor,
             target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(training loss, mean squared error). `forward` is the model or its DDP wrapper (which
     synchronises gradients only through its own call); pretraining targets are normalised."""
+    if cfg.context is not None:  # shorter blocks: the windows' consecutive pieces
+        obs, target = (a.reshape(-1, cfg.context, a.shape[-1]) for a in (obs, target))
     pred = forward(obs).float()
     if cfg.regime == "pretrain":
         target = normalise(target)
@@ -235,6 +245,8 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     val_set = WindowDataset(build_cache(data_dir, cache_dir, val_clips, 1.0, progress=False), target)
 
     overrides = {} if cfg.dropout is None else {"dropout": cfg.dropout}
+    if cfg.context is not None:
+        overrides["block_size"] = cfg.context
     torch.manual_seed(cfg.seed)  # initial weights (and a fine-tuned run's new head) follow the seed
     mean, var = normalisation_stats(data_dir)
     if cfg.regime == "finetune":
@@ -265,6 +277,8 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
         step, best = ckpt["step"], tuple(ckpt["best"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         if ckpt.get("done"):  # finished: nothing to train (delete the directory to train again)
+            if world.main and not (out / "record.json").exists():
+                _write_record(out, ckpt["record"])
             return ckpt["record"]
     elif world.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -343,9 +357,13 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
 
 def _same_run(stored: dict, current: dict) -> bool:
     """The same configuration, with paths compared as the files they name (relative or absolute)."""
+    defaults = asdict(TrainConfig(regime="pretrain"))  # fields added since a run was stored: their defaults
+
     def normal(config: dict) -> dict:
         init = config.get("init")
-        return {**config, "init": str(Path(init).resolve()) if init else None}
+        config = {**defaults, **config, "regime": config["regime"]}
+        return {**config, "init": str(Path(init).resolve()) if init else None,
+                "betas": tuple(config["betas"])}
     return normal(stored) == normal(current)
 
 

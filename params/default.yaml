@@ -14,15 +14,43 @@ data:
   workers: 2
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
-# parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay
-# (reference/study-calibration.md). Fine-tuning uses a lower learning rate than pretraining, as the paper.
+# parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay.
+# Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md).
+# Pretraining runs alone (2 threads); the other runs train study.jobs at a time with one thread each.
 train:
   common: {preset: micro, dropout: 0.0, steps: 2000, batch_size: 64, lr: 1.0e-3, schedule: cosine,
            warmup: 100, min_lr_ratio: 0.1, weight_decay: 0.1, val_interval: 200, val_windows: 2048,
-           checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 2}
-  pretrain: {data: large}
+           checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
+  pretrain: {data: large, threads: 2}
   finetune: {data: small, lr: 3.0e-4, freeze: none}
   scratch: {data: large}
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
-rollout: {episodes_per_clip: 2, max_steps: 500, batch_size: 16, workers: 2, seed: 0}
+rollout: {max_steps: 500, batch_size: 64, workers: 2, seed: 0}
+# The study: seeds, and the two evaluation protocols (the paper's, above, and a stress protocol).
+study:
+  seeds: [0, 1, 2]
+  ablation_seeds: [0]
+  jobs: 2
+  train_prompts: 1          # 52 training behaviours x 1 prompt x 3 seeds = 156 episodes per model
+  val_prompts: 4            # 13 validation behaviours x 4 prompts x 3 seeds = 156 episodes per model
+  pushes: [10, 20, 30]      # N·s on the pelvis (70 kg: 0.14-0.43 m/s); the expert stands 77 % at 20
+  push_seconds: 3.0
+  long_seconds: 60.0
+  long_noise: 0.2           # with 0.1 every learned policy stood 60 s (the expert 17 %)
+  stress_prompts: 1         # 65 behaviours x 3 seeds = 195 episodes per model and condition
+  continuation_seconds: 3.0
+# make calibrate: one seed per point, the remaining train parameters as above.
+calibration:
+  jobs: 2
+  push: 20.0
+  prompts: 2
+  points:
+    - {regime: scratch, data: small, lr: 1.0e-3, dropout: 0.0, steps: 600}
+    - {regime: scratch, data: small, lr: 1.0e-3, dropout: 0.0, steps: 1200}
+    - {regime: scratch, data: small, lr: 3.0e-4, dropout: 0.1, steps: 1200}
+    - {regime: finetune, data: small, lr: 1.0e-3, dropout: 0.0, steps: 600}
+    - {regime: finetune, data: small, lr: 3.0e-4, dropout: 0.0, steps: 600}
+    - {regime: finetune, data: small, lr: 1.0e-3, dropout: 0.0, steps: 1200}
+    - {regime: scratch, data: large, lr: 1.0e-3, dropout: 0.0, steps: 1000}
+    - {regime: scratch, data: large, lr: 1.0e-3, dropout: 0.0, steps: 2000}

@@ -16,4 +16,11 @@ train:
   pretrain: {data: large}
   finetune: {data: small, lr: 3.0e-4}
   scratch: {data: large}
-rollout: {episodes_per_clip: 2, max_steps: 80, batch_size: 4, workers: 2}
+rollout: {max_steps: 80, batch_size: 4, workers: 2}
+study: {seeds: [0, 1], ablation_seeds: [0], jobs: 2, train_prompts: 1, val_prompts: 2, pushes: [10, 30],
+        push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6}
+calibration:
+  jobs: 2
+  points:
+    - {regime: scratch, data: small, steps: 20}
+    - {regime: finetune, data: small, steps: 20}

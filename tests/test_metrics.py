@@ -85,3 +85,33 @@ def test_gpt_features_pick_a_block():
         M.gpt_features(GPT(preset("nano"), "action"), windows)
     records = [{"observations": np.zeros((100, 206), np.float32)}]
     assert M.observation_windows(records).shape == (3, 32, 206)  # 68 steps after the prompt, stride 16
+
+
+def test_continuation_error_per_body_part():
+    names = ["headrx", "lfemurrx", "lowerbackrx", "lhumerusrx"]
+    groups = M.joint_groups(names)
+    assert {g: list(v) for g, v in groups.items()} == {"legs": [1], "spine": [2], "neck and head": [0], "arms": [3]}
+    joints = np.zeros((40, 4))
+    reference = np.zeros((40, 4))
+    reference[33:, 1] = 0.4  # only the leg is off, from the first step after the prompt
+    out = M.continuation_error([{"joints": joints, "reference_joints": reference}], steps=5, groups=groups)
+    np.testing.assert_allclose(out, [[0.1, 0.4, 0.0, 0.0, 0.0]])
+    short = M.continuation_error([{"joints": joints[:20], "reference_joints": reference[:20]}], 5, groups)
+    assert np.isnan(short).all()  # ended during the prompt
+    with pytest.raises(M.MetricError, match="cover 1 of 2"):
+        M.joint_groups(["headrx", "mystery"])
+
+
+def test_permutation_test_and_seed_bootstrap():
+    rng = np.random.default_rng(0)
+    assert M.permutation_p(np.ones(50), np.zeros(50)) < 1e-3
+    assert M.permutation_p(rng.normal(size=60), rng.normal(size=60)) > 0.05
+    assert M.permutation_p([1, 1], [1, 1]) == 1.0
+    # Two seeds far apart: the two-level interval is wider than the one over pooled episodes.
+    seeds = [rng.normal(0.0, 0.1, 100), rng.normal(1.0, 0.1, 100)]
+    lo, hi = M.seed_bootstrap_ci(seeds)
+    plo, phi = M.bootstrap_ci(np.concatenate(seeds))
+    assert lo < plo and hi > phi and lo <= 0.5 <= hi
+    curve_t, alive = M.survival_curve([{"length": 3, "fell": True}, {"length": 5, "fell": False}], 5)
+    np.testing.assert_allclose(alive, [1, 1, 1, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(curve_t[-1], 0.15)

@@ -53,8 +53,12 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     figures = runs / "smoke" / "figures"
     for name in ("expert_quality.md", "humanoid.png", "models.md", "learning_curves.png", "dataset_size.png",
                  "episode_lengths_val.png", "durability_train.md", "prediction_scores_val.tex",
-                 "qualitative_wave.png", "videos/wave-HMG.mp4", "REPORT.md"):
+                 "qualitative_wave.png", "videos/wave-HMG.mp4", "stress_push.png", "stress_long.md",
+                 "continuation_val.md", "REPORT.md"):
         assert (figures / name).exists(), name
+    report = (figures / "REPORT.md").read_text()
+    for section in ("## The paper's protocol", "## The stress protocol", "## Continuation", "## The paper's claims"):
+        assert section in report, section
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(str(NOTEBOOKS[0]), str(tmp_path / "bad.ipynb"), kernel_name="python3",
                                    progress_bar=False, parameters={"scale": "nonsense", "runs": str(runs)})

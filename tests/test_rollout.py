@@ -100,24 +100,38 @@ def test_scores_from_records(setup):
     assert d.iloc[0]["behaviours"] == 2 and d.iloc[0]["A longer by ≥ 1 s"] == 2
 
 
-def test_metrics_entry_point_writes_tables_and_plots(setup):
-    from hmg import metrics as M
-
+def test_perturbations_after_the_prompt(setup):
     paths, out, clips = setup
-    cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=100, batch_size=4, workers=2)
-    val = paths.dataset("large")
-    val_clips = clip_frames(val, read_split(val, "val"))
-    for split, which in (("train", clips), ("val", val_clips)):
-        for name, model in (("HMG", out / "s"), ("MoCapAct-Small", out / "zero.pt"), ("expert", None)):
-            R.save_records(R.evaluate(model, which, paths.clips, cfg, progress=False),
-                           paths.root / "evaluation" / f"{name}-s0-{split}.npz", {"model": name, "split": split, "seed": 0})
-    assert M.main(["--scale", "smoke", "--runs", str(paths.root.parent), "--models", "HMG", "MoCapAct-Small",
-                   "--features", str(out / "p"), "--margin", "1"]) == 0
-    figures = paths.root / "figures"
-    for name in ("episode_lengths_train.png", "durability_val.md", "prediction_scores_train.tex"):
-        assert (figures / name).exists(), name
-    durability = (figures / "durability_train.csv").read_text().splitlines()
-    assert durability[1].startswith("HMG,MoCapAct-Small,2,")
+    base = dict(episodes_per_clip=2, max_steps=80, batch_size=2, workers=2)
+    clean = by_key(R.evaluate(None, clips, paths.clips, R.RolloutConfig(**base), progress=False))
+    noisy = R.evaluate(None, clips, paths.clips, R.RolloutConfig(**base, noise=0.2), progress=False)
+    again = by_key(R.evaluate(None, clips, paths.clips, R.RolloutConfig(**{**base, "workers": 1}, noise=0.2), progress=False))
+    prompt = R.RolloutConfig().prompt_steps
+    for r in noisy:
+        c = clean[(r["clip"], r["episode"])]
+        np.testing.assert_array_equal(r["joints"][:prompt + 1], c["joints"][:prompt + 1])  # the prompt is clean
+        assert np.abs(r["joints"][prompt + 2:] - c["joints"][prompt + 2:len(r["joints"])]).max() > 1e-3
+        np.testing.assert_array_equal(r["joints"], again[(r["clip"], r["episode"])]["joints"])  # seeded per episode
+    # A push of 200 N·s (about 3 m/s for 70 kg) topples the expert within 1.5 s; without it, it stands.
+    pushed = R.evaluate(None, clips, paths.clips, R.RolloutConfig(**base, push=200.0), progress=False)
+    assert all(r["fell"] for r in pushed)
+    assert not any(r["fell"] for r in clean.values())
+    with pytest.raises(ValueError, match="must be >= 0"):
+        R.RolloutConfig(push=-1.0)
+
+
+def test_memoryless_baseline_trains_and_acts_on_one_observation(setup, tiny_runs, tmp_path):
+    paths, out, clips = setup
+    runs = str(paths.root.parent)
+    assert T.main(["scratch", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "6", "--context", "1",
+                   "--out", str(tmp_path / "m")]) == 0
+    policy = R.Policy(tmp_path / "m")
+    assert policy.context == 1 and policy.model.pos_emb.shape[1] == 1
+    records = R.evaluate(tmp_path / "m", clips, paths.clips, R.RolloutConfig(episodes_per_clip=1, max_steps=40,
+                                                                               batch_size=2, workers=1), progress=False)
+    assert len(records) == len(clips) and all(r["length"] > 32 for r in records)
+    with pytest.raises(ValueError, match="divisor"):
+        T.TrainConfig(context=5)
 
 
 def test_replayed_prompt_reproduces_the_recorded_rollout(setup):

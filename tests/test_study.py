@@ -1,0 +1,32 @@
+"""The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
+import pytest
+import yaml
+
+from hmg import calibrate, study
+from hmg.paths import PARAMS
+
+
+def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
+    paths, _ = tiny_runs
+    assert calibrate.main(["--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
+    table = (paths.root / "figures" / "calibration.csv").read_text().splitlines()
+    assert table[0].startswith("regime,data,lr,dropout,steps,best val MSE")
+    assert [row.split(",")[0] for row in table[1:]] == ["scratch", "finetune"]
+    assert (paths.root / "figures" / "calibration.png").exists()
+    assert (paths.root / "calibration" / "datasmall-regimescratch-steps20" / "record.json").exists()
+
+
+def test_bad_study_and_calibration_sections(tmp_path, capsys):
+    smoke = yaml.safe_load((PARAMS / "smoke.yaml").read_text())
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**smoke, "study": {"seeds": [0], "sedes": [1]}, "calibration": {"jobs": 1, "pionts": []}}))
+    with pytest.raises(ValueError, match=r"bad.yaml study: unknown keys \['sedes'\]"):
+        study.study_config(str(bad))
+    assert calibrate.main(["--scale", str(bad)]) == 2
+    assert "calibration: unknown keys ['pionts']" in capsys.readouterr().err
+
+
+def test_seeds_per_model():
+    cfg = study.StudyConfig(seeds=(0, 1, 2), ablation_seeds=(5,))
+    assert cfg.seeds_of("HMG") == (0, 1, 2) and cfg.seeds_of("MoCapAct-Small", [7]) == (7,)
+    assert cfg.seeds_of("HMG-half") == cfg.seeds_of("Memoryless-Large") == (5,)
