@@ -55,7 +55,7 @@ $(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb
 $(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb
 $(NB_DIR)/04_dataset_size.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/05_durability.ipynb: $(NB_DIR)/03_models.ipynb
-$(NB_DIR)/06_metrics.ipynb: $(NB_DIR)/05_durability.ipynb
+$(NB_DIR)/06_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb
 $(NB_DIR)/07_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
 
 pretrain:    $(NB_DIR)/02_pretrain.ipynb

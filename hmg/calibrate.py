@@ -71,7 +71,8 @@ def calibrate(scale: str, runs: str | None = None, progress: bool = True) -> pd.
         completion = R.evaluate(run, val, paths.clips, paper, progress=False)
         standing = R.evaluate(run, every, paths.clips, pushed, progress=False)
         seconds = np.array([r["length"] for r in completion]) * CONTROL_TIMESTEP
-        rows.append({"regime": point["regime"], "data": config["train"]["data"], "lr": config["train"]["lr"],
+        rows.append({"regime": point["regime"], "data": config["train"]["data"],
+                     "share of the set": config["train"]["fraction"], "lr": config["train"]["lr"],
                      "dropout": config["model"]["dropout"], "steps": config["train"]["steps"],
                      "best val MSE": record["best_val_mse"], "at step": record["best_step"],
                      "final val MSE": [l["val_mse"] for l in log if "val_mse" in l][-1],
@@ -96,7 +97,8 @@ def _figure(table: pd.DataFrame, push: float):
 
     fig, (mse_ax, push_ax) = plt.subplots(1, 2, figsize=(10, 3.8))
     for regime_data, rows in table.groupby(["regime", "data"], sort=False):
-        labels = [f"lr {r.lr:g}, drop {r.dropout:g}, {r.steps} st" for r in rows.itertuples()]
+        labels = [f"lr {r.lr:g}, drop {r.dropout:g}, {r.steps} st" + ("" if r[2] == 1 else f", x{r[2]:g}")
+                  for r in rows.itertuples(index=False)]
         mse_ax.scatter(labels, rows["best val MSE"], label=" on ".join(regime_data))
         push_ax.scatter(labels, rows[f"standing after {push:g} N·s"], label=" on ".join(regime_data))
     mse_ax.set(yscale="log", ylabel="best validation MSE", title="offline")

@@ -268,7 +268,8 @@ def plan_replays(data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConf
 
 
 def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_dir: str | os.PathLike,
-             cfg: RolloutConfig, progress: bool = True, episodes: list[Episode] | None = None) -> list[dict]:
+             cfg: RolloutConfig, progress: bool = True, episodes: list[Episode] | None = None,
+             desc: str = "episodes") -> list[dict]:
     """Motion-completion records for every planned episode (checkpoint None: the expert itself).
     `episodes` overrides the plan (e.g. replayed prompts from `plan_replays`)."""
     if checkpoint is not None:
@@ -283,7 +284,7 @@ def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_
     jobs = [(episodes[i:i + size], cfg, b) for b, i in enumerate(range(0, len(episodes), size))]
     init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
     with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=_init_worker, initargs=init) as pool:
-        batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc="episodes", unit="batch",
+        batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc=desc, unit="batch",
                             disable=not progress))
     return [r for batch in batches for r in batch]
 
@@ -304,13 +305,14 @@ def save_records(records: list[dict], path: str | os.PathLike, meta: dict, confi
     for k, v in meta.items():
         table.insert(0, k, v)
     table["seconds"] = table["length"] * CONTROL_TIMESTEP
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")  # per process: make -j may write the same record
     np.savez(tmp, offsets=np.r_[0, np.cumsum(rows)], meta=json.dumps({**meta, "config": config}),
              table=table.to_json(), **arrays)
     os.replace(tmp, path)
     csv = path.with_suffix(".csv")
-    table.to_csv(csv.with_name(csv.name + ".tmp"), index=False)
-    os.replace(csv.with_name(csv.name + ".tmp"), csv)
+    tmp_csv = csv.with_name(f"{csv.name}.{os.getpid()}.tmp")
+    table.to_csv(tmp_csv, index=False)
+    os.replace(tmp_csv, csv)
     return path
 
 

@@ -243,7 +243,8 @@ def _evaluate(scale: str, names, seeds, runs, progress, condition: str, clips_of
         config = {"protocol": asdict(cfg),
                   "trained": None if model is None else json.loads((model / "record.json").read_text())}
         if not (path.exists() and R.load_meta(path).get("config") == config):
-            records = R.evaluate(model, clips_of_split, paths.clips, cfg, progress=progress)
+            records = R.evaluate(model, clips_of_split, paths.clips, cfg, progress=progress,
+                                 desc=f"{name} s{seed} {condition}")
             if keep is not None:
                 records = [{k: v for k, v in r.items() if k not in R.RAGGED or k in keep} for r in records]
             R.save_records(records, path, {"model": name, "seed": seed, "condition": condition}, config)

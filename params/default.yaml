@@ -15,15 +15,17 @@ data:
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay.
-# Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md).
+# Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md):
+# dropout 0.1 with lr 3e-4 under-fits in a short budget; fine-tuning at lr 1e-3 beats 3e-4 and peaks by
+# step 600; scratch training gains little beyond 1000 steps. Pretraining keeps 2000 steps (not swept).
 # Pretraining runs alone (2 threads); the other runs train study.jobs at a time with one thread each.
 train:
   common: {preset: micro, dropout: 0.0, steps: 2000, batch_size: 64, lr: 1.0e-3, schedule: cosine,
            warmup: 100, min_lr_ratio: 0.1, weight_decay: 0.1, val_interval: 200, val_windows: 2048,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
-  pretrain: {data: large, threads: 2}
-  finetune: {data: small, lr: 3.0e-4, freeze: none}
-  scratch: {data: large}
+  pretrain: {data: large, steps: 2000, threads: 2}
+  finetune: {data: small, lr: 1.0e-3, steps: 600, freeze: none}   # longer over-fits (calibration)
+  scratch: {data: large, steps: 1000}                             # Large, Small and the memoryless model
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
 rollout: {max_steps: 500, batch_size: 64, workers: 2, seed: 0}
@@ -49,6 +51,8 @@ calibration:
     - {regime: scratch, data: small, lr: 1.0e-3, dropout: 0.0, steps: 600}
     - {regime: scratch, data: small, lr: 1.0e-3, dropout: 0.0, steps: 1200}
     - {regime: scratch, data: small, lr: 3.0e-4, dropout: 0.1, steps: 1200}
+    - {regime: scratch, data: small, fraction: 0.25, lr: 1.0e-3, dropout: 0.0, steps: 2000}
+    - {regime: scratch, data: small, fraction: 0.5, lr: 1.0e-3, dropout: 0.0, steps: 2000}
     - {regime: finetune, data: small, lr: 1.0e-3, dropout: 0.0, steps: 600}
     - {regime: finetune, data: small, lr: 3.0e-4, dropout: 0.0, steps: 600}
     - {regime: finetune, data: small, lr: 1.0e-3, dropout: 0.0, steps: 1200}

@@ -10,7 +10,7 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     paths, _ = tiny_runs
     assert calibrate.main(["--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
     table = (paths.root / "figures" / "calibration.csv").read_text().splitlines()
-    assert table[0].startswith("regime,data,lr,dropout,steps,best val MSE")
+    assert table[0].startswith("regime,data,share of the set,lr,dropout,steps,best val MSE")
     assert [row.split(",")[0] for row in table[1:]] == ["scratch", "finetune"]
     assert (paths.root / "figures" / "calibration.png").exists()
     assert (paths.root / "calibration" / "datasmall-regimescratch-steps20" / "record.json").exists()
