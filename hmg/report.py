@@ -108,10 +108,12 @@ class _Claims:
         ok = (a_ahead and p < 0.05) if kind == "better" else (a_ahead or p >= 0.05)
         evidence = (f"{a} {ma:.3g} [{la:.3g}, {ha:.3g}] vs {b} {mb:.3g} [{lb:.3g}, {hb:.3g}] {unit} "
                     f"({len(ga)} vs {len(gb)} seeds, {len(va)} vs {len(vb)} episodes)")
-        self.add(claim, protocol, evidence, f"{p:.2g}", ok)
+        self.add(claim, protocol, evidence, f"{p:.2g}", ok, contradicted=ma != mb and not a_ahead and p < 0.05)
 
-    def add(self, claim: str, protocol: str, evidence: str, p: str, supported: bool | None) -> None:
-        verdict = "not testable here" if supported is None else "supported" if supported else "not supported"
+    def add(self, claim: str, protocol: str, evidence: str, p: str, supported: bool | None,
+            contradicted: bool = False) -> None:
+        verdict = ("not testable here" if supported is None else "supported" if supported
+                   else "contradicted" if contradicted else "not supported")
         self.rows.append({"claim": claim, "protocol": protocol, "our evidence (95 % CI)": evidence, "p": p,
                           "verdict": verdict})
 
@@ -272,7 +274,9 @@ def write_report(scale: str, records: dict, directory, features_model=None, runs
                    error, "rad", a_better="lower")
     lines += ["## The paper's claims, and ours", "",
               "*supported*: the direction the paper states and p < 0.05 (for \"about as long\" and \"at least as "
-              "good\": not significantly worse); *not supported*: this run does not support the claim at this scale.",
+              "good\": not significantly worse); *contradicted*: the opposite direction with p < 0.05; *not "
+              "supported*: this run does not support the claim at this scale (no significant difference, or a "
+              "saturated protocol).",
               "", _markdown(claims.table()) if claims.rows else "(no claims could be tested)", ""]
     text = "\n".join(lines)
     path = directory / "REPORT.md"
