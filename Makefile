@@ -72,7 +72,7 @@ calibrate: $(RUNS)/data/.done
 
 # JupyterLab on the notebooks (the same kernel and package).
 lab: $(ENV)
-	$(PY) -m jupyter lab notebooks/
+	$(PY) -m jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
 
 # Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading,
 # training throughput, and batched motion completion with the scale's MoCapAct-Large model.
