@@ -29,19 +29,17 @@ def point_name(point: dict) -> str:
 
 
 def train_point(scale: str, point: dict, runs: str | None) -> dict:
-    from hmg.train import config_from_params, train  # noqa: PLC0415
+    from hmg.train import train  # noqa: PLC0415
 
     paths = S.paths_of(scale, runs)
-    overrides = {k: v for k, v in point.items() if k != "regime"}
-    if point["regime"] == "finetune":
-        overrides["init"] = str(S.run_dir(paths, S.PRETRAIN, 0))
-    cfg = config_from_params(point["regime"], scale, overrides)
+    spec = S.ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
+    extra = {k: v for k, v in point.items() if k not in ("regime", "data", "fraction", "seed")}
+    cfg = S.train_config(scale, spec, point.get("seed", 0), paths, **extra)
     return train(cfg, paths.root / "calibration" / point_name(point), paths, progress=False)
 
 
 def calibrate(scale: str, runs: str | None = None, progress: bool = True) -> pd.DataFrame:
     from hmg import rollout as R  # noqa: PLC0415
-    from hmg.config import build_config  # noqa: PLC0415
     from hmg.plots import save_figure  # noqa: PLC0415
     from hmg.report import save_table  # noqa: PLC0415
 
@@ -53,14 +51,15 @@ def calibrate(scale: str, runs: str | None = None, progress: bool = True) -> pd.
     points, jobs, push = section.get("points", []), section.get("jobs", 1), section.get("push", 20.0)
     if not points:
         raise ValueError(f"{params.path}: calibration.points is empty; nothing to sweep")
+    incomplete = [p for p in points if not {"regime", "data"} <= set(p)]
+    if incomplete:
+        raise ValueError(f"{params.path}: calibration points {incomplete} need a regime and a data set")
     if any(p.get("regime") == "finetune" for p in points):
         S.train_model(scale, S.PRETRAIN, 0, runs, progress)
     records = S.in_parallel(train_point, [(scale, p, runs) for p in points], jobs, "calibration runs", progress)
-    base = params.rollout
-    paper = build_config(R.RolloutConfig, {**base, "episodes_per_clip": section.get("prompts", 2)}, f"{params.path} rollout")
-    pushed = build_config(R.RolloutConfig, {**base, "episodes_per_clip": 1, "push": float(push),
-                                            "max_steps": paper.prompt_steps + round(3.0 / CONTROL_TIMESTEP)},
-                          f"{params.path} rollout")
+    paper = S.rollout_config(scale, episodes_per_clip=section.get("prompts", 2))
+    pushed = S.rollout_config(scale, episodes_per_clip=1, push=float(push),
+                              max_steps=paper.prompt_steps + round(3.0 / CONTROL_TIMESTEP))
     val = S.clips_of(scale, runs, ["val"])
     every = S.clips_of(scale, runs, ["train", "val"])
     rows = []

@@ -10,6 +10,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from hmg.layout import CONTROL_TIMESTEP  # noqa: E402
+
 
 def save_figure(fig, directory: str | os.PathLike, name: str) -> list[Path]:
     directory = Path(directory)
@@ -56,7 +58,7 @@ def episode_lengths(records_by_model: dict[str, list[dict]], title: str, cap_s: 
 
     fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(records_by_model), 4))
     names = list(records_by_model)
-    seconds = [np.array([r["length"] for r in records_by_model[m]]) * 0.03 for m in names]
+    seconds = [np.array([r["length"] for r in records_by_model[m]]) * CONTROL_TIMESTEP for m in names]
     ax.boxplot(seconds, showmeans=True, widths=0.5)
     ax.set_xticks(range(1, len(names) + 1), names)
     rng = np.random.default_rng(0)

@@ -75,15 +75,29 @@ def study_config(scale: str) -> StudyConfig:
     return build_config(StudyConfig, params.study, f"{params.path} study")
 
 
+def rollout_config(scale: str, **overrides):
+    """The scale's motion-completion settings (params rollout:), then `overrides`."""
+    from hmg.rollout import RolloutConfig  # noqa: PLC0415
+
+    params = load_params(scale)
+    return build_config(RolloutConfig, {**params.rollout, **overrides}, f"{params.path} rollout")
+
+
+def cap_seconds(scale: str) -> float:
+    """The paper's protocol's episode cap in seconds, prompt included."""
+    return rollout_config(scale).max_steps * CONTROL_TIMESTEP
+
+
 def paths_of(scale: str, runs: str | None = None) -> RunPaths:
     return RunPaths.for_scale(load_params(scale).scale, runs)
 
 
-def train_config(scale: str, spec: ModelSpec, seed: int, paths: RunPaths):
-    """The hmg.train configuration of a model: the scale's parameters, then the model's own."""
+def train_config(scale: str, spec: ModelSpec, seed: int, paths: RunPaths, **extra):
+    """The hmg.train configuration of a model: the scale's parameters, then the model's own, then
+    `extra` (TrainConfig fields, e.g. a calibration point's lr)."""
     from hmg.train import config_from_params  # noqa: PLC0415
 
-    overrides = {"data": spec.data, "fraction": spec.fraction, "seed": seed}
+    overrides = {"data": spec.data, "fraction": spec.fraction, "seed": seed, **extra}
     if spec.context is not None:
         overrides["context"] = spec.context
     if spec.regime == "finetune":
@@ -92,9 +106,9 @@ def train_config(scale: str, spec: ModelSpec, seed: int, paths: RunPaths):
 
 
 def run_dir(paths: RunPaths, spec: ModelSpec, seed: int) -> Path:
-    frac = "" if spec.fraction == 1 else f"-f{spec.fraction:g}"
-    ctx = "" if spec.context is None else f"-c{spec.context}"
-    return paths.root / "models" / f"{spec.regime}-{spec.data}{frac}{ctx}-s{seed}"
+    from hmg.train import run_name  # noqa: PLC0415
+
+    return paths.root / "models" / run_name(spec.regime, spec.data, spec.fraction, spec.context, seed)
 
 
 # -- 01 data --------------------------------------------------------------------------------------------
@@ -234,8 +248,7 @@ def _evaluate(scale: str, names, seeds, runs, progress, condition: str, clips_of
 
     from hmg import rollout as R  # noqa: PLC0415
 
-    params, paths, study = load_params(scale), paths_of(scale, runs), study_config(scale)
-    cfg = build_config(R.RolloutConfig, {**params.rollout, **overrides}, f"{params.path} rollout")
+    paths, study, cfg = paths_of(scale, runs), study_config(scale), rollout_config(scale, **overrides)
     jobs = [("expert", 0, None)] + [(n, s, run_dir(paths, MODELS[n], s)) for n in names for s in study.seeds_of(n, seeds)]
     out = {}
     for name, seed, model in jobs:
@@ -275,7 +288,7 @@ def evaluate_models(scale: str, names, seeds=None, splits=("train", "val"), runs
 def stress_conditions(scale: str) -> dict[str, dict]:
     """The stress protocol's conditions: name -> rollout overrides."""
     study = study_config(scale)
-    prompt = load_params(scale).rollout.get("prompt_steps", 32)
+    prompt = rollout_config(scale).prompt_steps
     base = {"episodes_per_clip": study.stress_prompts}
     out = {f"push{p:g}": {**base, "push": float(p), "max_steps": prompt + round(study.push_seconds / CONTROL_TIMESTEP)}
            for p in study.pushes}
@@ -307,7 +320,6 @@ def dataset_size_figure(scale: str, records: dict, runs: str | None = None):
     """Mean episode length on validation behaviours against the share of Small (the paper's Fig. 4)."""
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-
     def stats(name):
         mean, lo, hi = interval([np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP
                                   for recs in per_seed(records, name, "val")])
@@ -322,7 +334,7 @@ def dataset_size_figure(scale: str, records: dict, runs: str | None = None):
         m, (lo, hi) = stats(name)
         ax.axhline(m, ls=style, color="grey", label=f"{name} ({m:.2f} s)")
         ax.axhspan(lo, hi, color="grey", alpha=0.1)
-    cap = load_params(scale).rollout.get("max_steps", 500) * CONTROL_TIMESTEP
+    cap = cap_seconds(scale)
     ax.axhline(cap, color="k", lw=0.8, alpha=0.5)
     ax.set(xlabel="share of the Small set used for fine-tuning", ylabel="mean episode length (s)", xticks=xs,
            ylim=(0, cap * 1.05), title="Dataset size, validation behaviours (95 % CI over seeds and episodes)")
@@ -340,14 +352,12 @@ def interval(groups) -> tuple[float, float, float]:
     return (float(np.nanmean(values)) if len(values) else np.nan, *seed_bootstrap_ci(groups))
 
 
-def stress_figures(scale: str, records: dict, names, runs: str | None = None) -> dict[str, pd.DataFrame]:
-    """The stress protocol's tables and figures: survival against push, and survival over the long
-    horizon with execution noise; the expert is the reference. Intervals resample seeds, then episodes."""
+def stress_tables(scale: str, records: dict, names) -> dict[str, pd.DataFrame]:
+    """The stress protocol's tables (`push`, `long`), the expert first as the reference; intervals
+    resample seeds, then episodes."""
     from hmg import metrics as M  # noqa: PLC0415
-    from hmg.plots import survival_against_push, survival_curves  # noqa: PLC0415
 
-    study, paths = study_config(scale), paths_of(scale, runs)
-    models, out = ["expert", *names], {}
+    study, models, out = study_config(scale), ["expert", *names], {}
     if study.pushes:
         rows = []
         for push in study.pushes:
@@ -359,33 +369,45 @@ def stress_figures(scale: str, records: dict, names, runs: str | None = None) ->
                 rows.append({"model": m, "impulse (N·s)": push, "seeds": len(groups),
                              "episodes": sum(map(len, groups)), "survival": mean, "low": lo, "high": hi})
         out["push"] = pd.DataFrame(rows)
-        save_table(out["push"], paths.figures, "stress_push",
+    if study.long_seconds:
+        rows = []
+        for m in models:
+            by_seed = per_seed(records, m, "long")
+            if not by_seed:
+                continue
+            mean, lo, hi = interval([M.survived(recs) for recs in by_seed])
+            t_mean, t_lo, t_hi = interval([np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP for recs in by_seed])
+            rows.append({"model": m, "seeds": len(by_seed), "episodes": sum(map(len, by_seed)),
+                         f"survived {study.long_seconds:g} s": mean, "low": lo, "high": hi,
+                         "mean length (s)": t_mean, "length low": t_lo, "length high": t_hi})
+        out["long"] = pd.DataFrame(rows)
+    return out
+
+
+def stress_figures(scale: str, records: dict, names, runs: str | None = None) -> dict[str, pd.DataFrame]:
+    """The stress protocol's tables and figures: survival against push, and survival over the long
+    horizon with execution noise (`stress_push.*`, `stress_long.*`)."""
+    from hmg import metrics as M  # noqa: PLC0415
+    from hmg.plots import survival_against_push, survival_curves  # noqa: PLC0415
+
+    study, paths = study_config(scale), paths_of(scale, runs)
+    tables = stress_tables(scale, records, names)
+    if "push" in tables:
+        save_table(tables["push"], paths.figures, "stress_push",
                    f"Stress protocol, scale `{scale}`: share of episodes still standing {study.push_seconds:g} s after "
                    "a horizontal push on the pelvis at the prompt's end, every behaviour, 95 % interval over "
                    "seeds and episodes (the paper has no such protocol).")
-        save_figure(survival_against_push(out["push"]), paths.figures, "stress_push")
-    if study.long_seconds:
-        max_steps = round(study.long_seconds / CONTROL_TIMESTEP)
-        rows, curves = [], {}
-        for m in models:
-            groups = [M.survived(recs) for recs in per_seed(records, m, "long")]
-            if not groups:
-                continue
-            seconds = [np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP for recs in per_seed(records, m, "long")]
-            mean, lo, hi = interval(groups)
-            t_mean, t_lo, t_hi = interval(seconds)
-            rows.append({"model": m, "seeds": len(groups), "episodes": sum(map(len, groups)),
-                         f"survived {study.long_seconds:g} s": mean, "low": lo, "high": hi,
-                         "mean length (s)": t_mean, "length low": t_lo, "length high": t_hi})
-            curves[m] = M.survival_curve(pooled(records, m, "long"), max_steps)
-        out["long"] = pd.DataFrame(rows)
-        save_table(out["long"], paths.figures, "stress_long",
+        save_figure(survival_against_push(tables["push"]), paths.figures, "stress_push")
+    if "long" in tables:
+        save_table(tables["long"], paths.figures, "stress_long",
                    f"Stress protocol, scale `{scale}`: {study.long_seconds:g}-s episodes with execution noise "
                    f"σ = {study.long_noise:g} after the prompt, {' and '.join(study.long_splits)} behaviours, 95 % "
                    "intervals over seeds and episodes.")
+        max_steps = round(study.long_seconds / CONTROL_TIMESTEP)
+        curves = {m: M.survival_curve(pooled(records, m, "long"), max_steps) for m in tables["long"]["model"]}
         save_figure(survival_curves(curves, f"Survival over {study.long_seconds:g} s, execution noise σ = "
                                     f"{study.long_noise:g}"), paths.figures, "stress_long")
-    return out
+    return tables
 
 
 def continuation_table(scale: str, records: dict, names, split: str = "val", runs: str | None = None) -> pd.DataFrame:

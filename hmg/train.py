@@ -109,9 +109,14 @@ class TrainConfig:
         return "observation" if self.regime == "pretrain" else "action"
 
     def run_name(self) -> str:
-        frac = "" if self.fraction == 1 else f"-f{self.fraction:g}"
-        ctx = "" if self.context is None else f"-c{self.context}"
-        return f"{self.regime}-{Path(self.data).name}{frac}{ctx}-s{self.seed}"
+        return run_name(self.regime, self.data, self.fraction, self.context, self.seed)
+
+
+def run_name(regime: str, data: str, fraction: float = 1.0, context: int | None = None, seed: int = 0) -> str:
+    """A run directory's name, e.g. finetune-small-f0.25-s0 or scratch-large-c1-s0."""
+    frac = "" if fraction == 1 else f"-f{fraction:g}"
+    ctx = "" if context is None else f"-c{context}"
+    return f"{regime}-{Path(data).name}{frac}{ctx}-s{seed}"
 
 
 # -- distributed ---------------------------------------------------------------------------------
@@ -361,9 +366,7 @@ def _same_run(stored: dict, current: dict) -> bool:
 
     def normal(config: dict) -> dict:
         init = config.get("init")
-        config = {**defaults, **config, "regime": config["regime"]}
-        return {**config, "init": str(Path(init).resolve()) if init else None,
-                "betas": tuple(config["betas"])}
+        return {**defaults, **config, "init": str(Path(init).resolve()) if init else None}
     return normal(stored) == normal(current)
 
 
@@ -400,9 +403,10 @@ def config_from_params(regime: str, scale: str, overrides: dict) -> TrainConfig:
     """`params/<scale>.yaml`: train.common, then train.<regime>, then the command line."""
     from hmg.config import build_config, load_params  # noqa: PLC0415
 
-    section = load_params(scale).train
+    params = load_params(scale)
+    section = params.train
     values = {**section.get("common", {}), **section.get(regime, {}), **overrides, "regime": regime}
-    return build_config(TrainConfig, values, f"params/{scale}.yaml train")
+    return build_config(TrainConfig, values, f"{params.path} train")
 
 
 def _parser() -> argparse.ArgumentParser:
