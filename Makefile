@@ -8,18 +8,18 @@ PY       := .venv/bin/python
 RUNS     := runs/$(SCALE)
 ENV      := .venv/.installed
 # What the data depends on (the collection also fingerprints its own code and settings).
-DATA_SRC := $(addprefix hmg/,layout.py humanoid.py balance.py clips.py expert.py collect.py h5layout.py config.py)
+DATA_SRC := $(addprefix hmg/,layout.py humanoid.py balance.py gait.py clips.py expert.py collect.py h5layout.py config.py)
 export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
-.PHONY: all help env test data pretrain models ablation durability metrics qualitative figures calibrate lab \
+.PHONY: all help env test data locomotion pretrain models ablation durability metrics qualitative figures calibrate lab \
         bench lock clean clean-data
 .DELETE_ON_ERROR:
 
 all: figures
 
 help:
-	@echo "make env | test | data | pretrain | models | ablation | durability | metrics | qualitative |"
+	@echo "make env | test | data | locomotion | pretrain | models | ablation | durability | metrics | qualitative |"
 	@echo "     figures (all of the study) | calibrate (the recipe sweep) | lab (JupyterLab) | bench | lock |"
 	@echo "     clean | clean-data"
 	@echo "variables: SCALE=smoke|default|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
@@ -67,6 +67,10 @@ qualitative: $(NB_DIR)/07_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
 # The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
+# The stepping expert on the locomotion families, measured but not shipped (figures/locomotion_quality.*).
+locomotion: $(ENV)
+	$(PY) -m hmg.collect $(SCALE) --candidates
+
 calibrate: $(RUNS)/data/.done
 	$(PY) -m hmg.calibrate --scale $(SCALE)
 

@@ -23,6 +23,8 @@ UPRIGHT_QUAT = np.array([0.859, 1.0, 1.0, 0.859]) / np.linalg.norm([0.859, 1.0, 
 STANCE_HALF_WIDTH = 0.10  # metres, foot centre to the body's sagittal plane
 # A-pose arms (left and right rz mirrored); everything else at zero unless a behaviour moves it.
 A_POSE = {"lhumerusrz": 1.0, "rhumerusrz": -1.0, "lradiusrx": 0.3, "rradiusrx": 0.3}
+STANDING_PENETRATION = 1.5e-4  # m: how far the soles sink in to carry the body
+FREE_JOINT_WEIGHT = 0.05  # soft pull of joints freed for the IK (spine roll) to their start
 _LEG_NOMINAL = {"femurrx": -0.05, "tibiarx": 0.1}
 
 
@@ -98,7 +100,7 @@ class Statics:
                 jacs.append(jp)
         return np.array(jacs)
 
-    def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs):
+    def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs, q_soft, roll_weight):
         """Weighted residual (hard constraints x100, then soft preferences), its Jacobian over
         `dofs`, and the largest hard-constraint error."""
         m, h = self.m, self.h
@@ -126,30 +128,42 @@ class Statics:
             rows.append([self.d.xpos[h.root_body, 2] - pelvis_z])
             jac.append(jp[2:3])
         hard = np.concatenate([np.ravel(r) for r in rows])
-        # Soft: root near upright, legs near their nominal angles.
+        # Soft: root near upright (rotation in the root's axes: x sideways, y up, z forward, so
+        # z is the pelvis roll), legs near their nominal angles, freed joints near their start.
         rel, rotvec = np.zeros(4), np.zeros(3)
         mujoco.mju_negQuat(rel, upright)
         mujoco.mju_mulQuat(rel, rel, q[3:7])
         mujoco.mju_quat2Vel(rotvec, rel, 1.0)
-        soft = np.r_[0.3 * rotvec, 0.03 * (q[h.qpos_idx[self.leg]] - self.leg_nominal)]
+        joints, nominal, weight = q_soft
+        root_w = np.array([0.3, 0.3, roll_weight])
+        soft = np.r_[root_w * rotvec, weight * (q[h.qpos_idx[joints]] - nominal)]
         J_soft = np.zeros((len(soft), len(dofs)))
-        J_soft[0:3, 3:6] = 0.3 * np.eye(3)
-        J_soft[3:, 6:] = 0.03 * np.eye(len(self.leg))
+        J_soft[0:3, 3:6] = np.diag(root_w)
+        J_soft[3:, 6:] = np.diag(weight)
         J = np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
         return np.r_[100.0 * hard, soft], J, float(np.abs(hard).max())
 
     def solve(self, qpos: np.ndarray, feet: dict[str, Footprint], com_xy: np.ndarray,
               pelvis_z: float | None, upright: np.ndarray = UPRIGHT_QUAT,
-              free_yaw: bool = False, iterations: int = 100) -> tuple[np.ndarray, float]:
+              free_yaw: bool = False, iterations: int = 100,
+              free_joints: tuple[str, ...] = (),
+              roll_weight: float = 0.3) -> tuple[np.ndarray, float]:
         """Legs and root such that both soles lie flat on their footprints, the centre of mass is at
         `com_xy` and the pelvis at `pelvis_z` (free if None); the upper body stays as in `qpos`.
         With `free_yaw` the feet keep the heading that suits the leg joints' nominal angles.
+        `free_joints` may move too (stepping frees the spine's lateral bend), and a low
+        `roll_weight` lets the pelvis roll, which a leg without ankle roll needs in single support.
         Levenberg-Marquardt on analytic Jacobians. Returns the pose and the largest hard-constraint
         error (metres)."""
         m, h = self.m, self.h
-        dofs = np.r_[np.arange(6), h.dof_idx[self.leg]]
-        lo, hi = h.joint_range[self.leg].T
-        args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs)
+        extra = np.array([h.joint_names.index(j) for j in free_joints], dtype=int)
+        joints = np.r_[self.leg, extra]
+        dofs = np.r_[np.arange(6), h.dof_idx[joints]]
+        lo, hi = h.joint_range[joints].T
+        # Soft: legs near their nominal angles, the freed joints near where they start.
+        q_soft = (joints, np.r_[self.leg_nominal, qpos[h.qpos_idx[extra]]],
+                  np.r_[np.full(len(self.leg), 0.03), np.full(len(extra), FREE_JOINT_WEIGHT)])
+        args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs, q_soft, roll_weight)
         q = qpos.copy()
         r, J, err = self._ik_residual(q, *args)
         damping = 1e-4
@@ -162,7 +176,7 @@ class Statics:
             dq[dofs] = step
             trial = q.copy()
             mujoco.mj_integratePos(m, trial, dq, 1.0)
-            trial[h.qpos_idx[self.leg]] = np.clip(trial[h.qpos_idx[self.leg]], lo, hi)
+            trial[h.qpos_idx[joints]] = np.clip(trial[h.qpos_idx[joints]], lo, hi)
             r2, J2, err2 = self._ik_residual(trial, *args)
             if r2 @ r2 < r @ r:
                 q, r, J, err = trial, r2, J2, err2
@@ -201,7 +215,9 @@ class Statics:
         """Tilt and lower the body so that mj_inverse needs no vertical force and no roll/pitch
         torque on the free joint: the contacts then carry the body. Returns (qpos, joint torques)."""
         self.kinematics(qpos)
-        pivot = 0.5 * (self.sole("l").mean(axis=0) + self.sole("r").mean(axis=0))
+        soles = [self.sole(side) for side in "lr"]
+        planted = [p for p in soles if p[:, 2].min() < 1e-4] or soles  # tilt about the support
+        pivot = np.mean([p.mean(axis=0) for p in planted], axis=0)
         pivot[2] = 0.0
         root = self.h.root_body
 
@@ -210,7 +226,10 @@ class Statics:
             torque = self.d.xmat[root].reshape(3, 3) @ f[3:6]  # the free joint's torque is body-frame
             return [f[2] / 100.0, torque[0] / 10.0, torque[1] / 10.0, 0.3 * p[1], 0.3 * p[2]]
 
-        p = least_squares(residual, np.zeros(3) if x0 is None else x0, method="lm",
+        # On one foot, start pressed in: from first touch (no force, no gradient in the tilt) the
+        # solver can settle on a balance on the foot's outer edge.
+        start = np.array([-STANDING_PENETRATION if len(planted) == 1 else 0.0, 0.0, 0.0]) if x0 is None else x0
+        p = least_squares(residual, start, method="lm",
                           x_scale=np.array([1e-4, 1e-3, 1e-3]), xtol=1e-12, ftol=1e-12).x
         q = self._tilted(qpos, p, pivot)
         tau = self.inverse(q, qvel, qacc)

@@ -14,10 +14,12 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import h5py
+import mujoco
 import numpy as np
 
-from hmg.balance import Statics
-from hmg.config import FAMILIES
+from hmg import gait
+from hmg.balance import STANCE_HALF_WIDTH, UPRIGHT_QUAT, Statics
+from hmg.config import FAMILIES, IN_PLACE_FAMILIES, LOCOMOTION_FAMILIES
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP
 
@@ -26,6 +28,9 @@ KEYFRAME_EVERY = 3     # IK every 0.09 s, poses linearly interpolated in between
 SNIPPET_MAX = 210      # MoCapAct's snippets: at most 210 frames, overlapping by 33
 SNIPPET_OVERLAP = 33
 SPINE = ("lowerback", "upperback", "thorax")
+SPINE_ROLL = tuple(f"{j}rz" for j in SPINE)
+STEPPING_ROLL_WEIGHT = 0.03   # pelvis roll, 10x looser than the other root rotations
+TIMING = gait.Timing()
 NECK = ("lowerneck", "upperneck", "head")
 
 
@@ -53,6 +58,9 @@ class Behaviour:
     squat: tuple[float, float] = (0.0, 0.0)         # pelvis drop amplitude (m), frequency (Hz)
     com: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # x amp, y amp (m), freq, phase
     scale: float = 1.0                    # shrunk by resampling when the clean rollout falls
+    # Locomotion: footsteps (swing side, dx, dy, dyaw) from that foot's standing footprint, taken
+    # in order with `gait.TIMING`; empty for in-place behaviours (both feet planted throughout).
+    steps: tuple[tuple[str, float, float, float], ...] = ()
 
     @property
     def n_frames(self) -> int:
@@ -66,6 +74,7 @@ class Behaviour:
         d = json.loads(text)
         d["channels"] = tuple(Channel(**c) for c in d["channels"])
         d["squat"], d["com"] = tuple(d["squat"]), tuple(d["com"])
+        d["steps"] = tuple((str(side), *map(float, rest)) for side, *rest in d.get("steps", ()))
         return Behaviour(**d)
 
 
@@ -132,12 +141,38 @@ def _family_channels(family: str, rng: np.random.Generator, amp: float = 1.0) ->
     return out
 
 
+def _footsteps(family: str, rng: np.random.Generator, amp: float) -> tuple:
+    """Two quasi-static steps (see `gait`): offsets of the swing foot from its standing footprint."""
+    U, first = rng.uniform, str(rng.choice(["l", "r"]))
+    other = "r" if first == "l" else "l"
+    if family == "march":       # each foot lifts and lands where it stood
+        return ((first, 0.0, 0.0, 0.0), (other, 0.0, 0.0, 0.0))
+    if family == "side_step":   # one foot steps out and back
+        dy = amp * U(0.05, 0.10) * (1.0 if first == "l" else -1.0)
+        return ((first, 0.0, dy, 0.0), (first, 0.0, 0.0, 0.0))
+    if family == "turn":        # both feet rotate about the stance centre; the turn side opens first
+        angle = amp * U(0.075, 0.15) * (1.0 if first == "l" else -1.0)  # 0.15-0.3 rad fell half as often
+        steps = []
+        for side in (first, other):
+            y = STANCE_HALF_WIDTH * (1.0 if side == "l" else -1.0)
+            steps.append((side, -y * np.sin(angle), y * (np.cos(angle) - 1.0), angle))
+        return tuple(steps)
+    # walk: one foot forward, the other closes up to it (a step-to gait), then stop
+    length = amp * U(0.10, 0.15)
+    return ((first, length, 0.0, 0.0), (other, length, 0.0, 0.0))
+
+
 def sample_behaviour(family: str, index: int, seed: int, duration: float, scale: float = 1.0) -> Behaviour:
-    """Behaviour number `index` of `family`, drawn from `seed` (same arguments, same behaviour)."""
+    """Behaviour number `index` of `family`, drawn from `seed` (same arguments, same behaviour).
+    A locomotion behaviour lasts as long as its footsteps take (`gait.TIMING`), not `duration`."""
     rng = np.random.default_rng([seed, FAMILIES.index(family) if family in FAMILIES else 99, index])
     name = f"SYN_{family}_{index:03d}"
+    if family in LOCOMOTION_FAMILIES:
+        steps = _footsteps(family, rng, scale)
+        seconds = np.ceil(TIMING.seconds(steps) / CONTROL_TIMESTEP) * CONTROL_TIMESTEP
+        return Behaviour(name, family, seed, float(np.round(seconds, 2)), scale=scale, steps=steps)
     if family == "combo":
-        parts = rng.choice([f for f in FAMILIES if f not in ("stand", "combo")],
+        parts = rng.choice([f for f in IN_PLACE_FAMILIES if f not in ("stand", "combo")],
                            size=int(rng.integers(2, 4)), replace=False)
         merged: dict = {"channels": ()}
         for part in parts:
@@ -159,7 +194,9 @@ def shrink(behaviour: Behaviour, factor: float = 0.7) -> Behaviour:
     channels = tuple(replace(c, amp=c.amp * factor, bias=c.bias * factor) for c in behaviour.channels)
     squat = (behaviour.squat[0] * factor, behaviour.squat[1])
     com = (behaviour.com[0] * factor, behaviour.com[1] * factor, *behaviour.com[2:])
-    return replace(behaviour, channels=channels, squat=squat, com=com, scale=behaviour.scale * factor)
+    steps = tuple((side, dx * factor, dy * factor, dyaw * factor) for side, dx, dy, dyaw in behaviour.steps)
+    return replace(behaviour, channels=channels, squat=squat, com=com, steps=steps,
+                   scale=behaviour.scale * factor)
 
 
 # -- from a behaviour to a physically balanced pose sequence ----------------------------------
@@ -185,19 +222,50 @@ def targets(humanoid: Humanoid, standing_qpos: np.ndarray, behaviour: Behaviour)
     return joints, pelvis, com
 
 
+def step_plan(standing, behaviour: Behaviour) -> gait.Plan | None:
+    """The footstep plan of a locomotion behaviour (None for in-place ones)."""
+    if not behaviour.steps:
+        return None
+    feet = standing.feet
+    footholds = tuple((side, feet[side].x + dx, feet[side].y + dy, feet[side].yaw + dyaw)
+                      for side, dx, dy, dyaw in behaviour.steps)
+    # A resampled (shrunk) behaviour also lifts its feet less.
+    timing = replace(TIMING, lift=TIMING.lift * min(1.0, behaviour.scale))
+    return gait.plan(feet, footholds, timing, behaviour.n_frames)
+
+
+def _facing(heading: float) -> np.ndarray:
+    """The upright root orientation turned by `heading` about the vertical."""
+    turn, out = np.zeros(4), np.zeros(4)
+    mujoco.mju_axisAngle2Quat(turn, np.array([0.0, 0.0, 1.0]), heading)
+    mujoco.mju_mulQuat(out, turn, UPRIGHT_QUAT)
+    return out
+
+
 def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behaviour) -> np.ndarray:
-    """qpos per frame: IK at keyframes (warm-started), linear interpolation in between."""
+    """qpos per frame: IK at keyframes (warm-started), linear interpolation in between. Stepping
+    frees the spine's lateral bend and the pelvis roll, which single support needs (the ankle has
+    no roll joint)."""
     joints, pelvis, com = targets(humanoid, standing.qpos, behaviour)
     statics.kinematics(standing.qpos)
     com0 = statics.com()[:2]
+    plan = step_plan(standing, behaviour)
     n = behaviour.n_frames
-    keys = sorted(set(range(0, n, KEYFRAME_EVERY)) | {n - 1})
+    # Stepping solves every frame: between keyframes a swinging leg's interpolated pose sinks the
+    # feet by up to 1 mm (2 kN in the contact model) and kinks the velocities.
+    every = 1 if plan is not None else KEYFRAME_EVERY
+    keys = sorted(set(range(0, n, every)) | {n - 1})
     q = standing.qpos.copy()
     key_poses = []
     for k in keys:
         q = q.copy()
         q[humanoid.qpos_idx] = joints[k]
-        q, err = statics.solve(q, standing.feet, com0 + com[k], pelvis[k])
+        if plan is None:
+            q, err = statics.solve(q, standing.feet, com0 + com[k], pelvis[k])
+        else:
+            q, err = statics.solve(q, plan.footprints(k), plan.com[k] + com[k], None,
+                                   upright=_facing(plan.heading[k]), free_joints=SPINE_ROLL,
+                                   roll_weight=STEPPING_ROLL_WEIGHT)
         if err > 2e-3:
             raise InfeasibleBehaviour(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
         key_poses.append(q)
@@ -277,7 +345,7 @@ def write_splits(directory: str | os.PathLike, train: list[str], val: list[str])
 @dataclass
 class Catalogue:
     """Which behaviours make a dataset: families × count, split by behaviour."""
-    families: tuple[str, ...] = FAMILIES
+    families: tuple[str, ...] = IN_PLACE_FAMILIES
     train_per_family: int = 4
     val_per_family: int = 1
     duration: tuple[float, float] = (6.0, 10.0)

@@ -20,6 +20,7 @@ import multiprocessing as mp
 import os
 import shutil
 import sys
+import time
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -31,8 +32,9 @@ from tqdm.auto import tqdm
 
 from hmg import clips as C
 from hmg.balance import Statics
-from hmg.config import DataConfig, load_params
-from hmg.expert import Reference, Standing, TrackingExpert, build_standing, fallen, feedforward
+from hmg.config import FAMILIES, LOCOMOTION_FAMILIES, DataConfig, load_params
+from hmg.expert import (Reference, Standing, TrackingExpert, build_standing, fallen, feedforward,
+                        gain_schedule)
 from hmg.h5layout import DataError, write_clip_file, write_dataset_metrics
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP, EMBEDDED_OBSERVABLES
@@ -44,8 +46,9 @@ REF_LOOKAHEAD = 5        # MoCapAct episodes stop 5 frames before the snippet en
 RSI_MIN_STEPS = 30
 QUALITY_SECONDS = 10.0
 MAX_RESAMPLES = 4
+GAIN_EVERY = 6           # stepping: one LQR gain per 0.18 s of reference, interpolated between
 SETS = ("small", "large")
-GENERATING_MODULES = ("layout", "humanoid", "balance", "clips", "expert", "collect", "h5layout")
+GENERATING_MODULES = ("layout", "humanoid", "balance", "gait", "clips", "expert", "collect", "h5layout")
 
 
 @dataclass
@@ -98,7 +101,10 @@ def track(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Behavi
           reference: Reference | None = None) -> Tracked:
     if reference is None:
         poses = C.solve_poses(h, statics, standing, behaviour)
-        reference = feedforward(h, statics, poses, CONTROL_TIMESTEP)
+        plan = C.step_plan(standing, behaviour)
+        reference = feedforward(h, statics, poses, CONTROL_TIMESTEP, stepping=plan is not None)
+        if plan is not None:  # stepping: gains along the reference instead of the standing one
+            reference = gain_schedule(h, statics, reference, plan.left_load, GAIN_EVERY)
     joints, bodies = [], []
     for q in reference.qpos:
         statics.kinematics(q)
@@ -120,8 +126,7 @@ def prepare(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Beha
     saved = clips_dir / f"{behaviour.name}.expert.npz"
     if saved.exists():
         z = np.load(saved)
-        ref = Reference(z["qpos"], z["qvel"], z["act"], z["ctrl"])
-        tracked = track(h, statics, standing, C.Behaviour.from_json(str(z["behaviour"])), ref)
+        tracked = track(h, statics, standing, C.Behaviour.from_json(str(z["behaviour"])), Reference.load(z))
         tracked.resamples = int(z["resamples"])
         return tracked
     resamples = 0
@@ -143,8 +148,7 @@ def prepare(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Beha
     C.write_mocap_file(clips_dir / f"{behaviour.name}.h5", {behaviour.name: C.mocap_features(h, ref.qpos, ref.qvel)},
                        attrs={behaviour.name: {"behaviour": behaviour.to_json()}})
     tmp = clips_dir / f"{behaviour.name}.expert.tmp.npz"
-    np.savez(tmp, qpos=ref.qpos, qvel=ref.qvel, act=ref.act, ctrl=ref.ctrl,
-             behaviour=behaviour.to_json(), resamples=resamples)
+    np.savez(tmp, **ref.arrays(), behaviour=behaviour.to_json(), resamples=resamples)
     os.replace(tmp, saved)
     return tracked
 
@@ -193,8 +197,15 @@ def quality(h: Humanoid, tracked: Tracked, n_noisy: int, noise: float, seed: int
 _worker: dict = {}
 
 
+def _pool(workers: int, standing: Standing):
+    """Worker processes, started fresh with single-threaded BLAS: the stepping expert's Riccati
+    solves run 4x slower when two processes' BLAS threads share two cores."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    return mp.get_context("spawn").Pool(max(1, workers), initializer=_init_worker, initargs=(standing,))
+
+
 def _init_worker(standing: Standing) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     h = Humanoid()
     _worker.update(h=h, statics=Statics(h), standing=standing)
@@ -218,6 +229,31 @@ def _clip_job(job: tuple[C.Behaviour, DataConfig, RunPaths]) -> dict:
     tmp.write_text(json.dumps(row))
     os.replace(tmp, row_file)
     return row
+
+
+def _candidate_job(job: tuple[C.Behaviour, DataConfig]) -> dict:
+    behaviour, cfg = job
+    h, statics, standing = _worker["h"], _worker["statics"], _worker["standing"]
+    start = time.process_time()
+    tracked = track(h, statics, standing, behaviour)
+    built = time.process_time()
+    row = quality(h, tracked, cfg.quality_rollouts, cfg.noise, cfg.seed)
+    return {**row, "build_cpu_s": built - start,
+            "rollout_cpu_s_per_10s": (time.process_time() - built) / (1 + cfg.quality_rollouts)}
+
+
+def measure_candidates(cfg: DataConfig, families: tuple[str, ...], paths: RunPaths,
+                       progress: bool = True) -> list[dict]:
+    """Expert quality of families that a dataset does not (yet) ship: each behaviour's expert built
+    as collection would (without resampling) and measured as in the expert-quality table, with its
+    CPU cost. Nothing is written to the datasets."""
+    per_family = cfg.train_per_family + cfg.val_per_family
+    jobs = [(C.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg) for f in families for i in range(per_family)]
+    h = Humanoid()
+    paths.clips.mkdir(parents=True, exist_ok=True)
+    standing = build_standing(h, cache_dir=paths.clips)
+    with _pool(cfg.workers, standing) as pool:
+        return list(tqdm(pool.imap(_candidate_job, jobs), total=len(jobs), desc="candidates", disable=not progress))
 
 
 def fingerprint(cfg: DataConfig) -> str:
@@ -255,8 +291,7 @@ def collect(cfg: DataConfig, paths: RunPaths, progress: bool = True) -> list[dic
     h = Humanoid()
     standing = build_standing(h, cache_dir=paths.clips)
     jobs = [(b, cfg, paths) for b in train + val]
-    ctx = mp.get_context("fork")
-    with ctx.Pool(max(1, cfg.workers), initializer=_init_worker, initargs=(standing,)) as pool:
+    with _pool(cfg.workers, standing) as pool:
         rows = list(tqdm(pool.imap(_clip_job, jobs), total=len(jobs), desc="clips", disable=not progress))
     for s in SETS:
         C.write_splits(paths.dataset(s) / "clip_splits", [b.name for b in train], [b.name for b in val])
@@ -300,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("scale", help="smoke, default, or a params YAML file")
     p.add_argument("--runs", default=None, help="root of the run directories (default: runs/)")
     p.add_argument("--mocapact-dir", default=None, help="real MoCapAct data (overrides data.mocapact_dir)")
+    p.add_argument("--candidates", nargs="*", default=None, metavar="FAMILY",
+                   help="only measure the expert on these families (default: the locomotion ones) "
+                        "into the locomotion-quality table; no dataset is written")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     params = load_params(args.scale)
@@ -315,8 +353,16 @@ def main(argv: list[str] | None = None) -> int:
     if params.scale == "paper":
         p.error("the paper scale reads the real MoCapAct data: give --mocapact-dir DIR (make data "
                 "SCALE=paper MOCAPACT=DIR) with DIR/small and DIR/large")
-    rows = collect(params.data, paths)
     from hmg.report import expert_quality_table  # noqa: PLC0415 (pandas only when reporting)
+    if args.candidates is not None:
+        families = tuple(args.candidates) or LOCOMOTION_FAMILIES
+        unknown = [f for f in families if f not in FAMILIES]
+        if unknown:
+            p.error(f"--candidates: unknown {unknown}; expected some of {FAMILIES}")
+        rows = measure_candidates(params.data, families, paths)
+        print(expert_quality_table(rows, paths.figures, params, name="locomotion_quality").to_string())
+        return 0
+    rows = collect(params.data, paths)
     expert_quality_table(rows, paths.figures, params)
     return 0
 

@@ -9,23 +9,28 @@ dynamics, whose joint torques give the feed-forward. The label is
 
 The standing ankle servos (kp 120 N·m/rad) are far weaker than m·g·h ≈ 690 N·m/rad, so the
 posture is an open-loop unstable inverted pendulum: the feedback part is what keeps it up, and the
-label therefore depends on the state, as a clip expert's does. Locomotion is out of reach of one
-linearisation (the contact set changes); another expert would implement the same `TrackingExpert`
-interface (`label(data, k)`).
+label therefore depends on the state, as a clip expert's does.
+
+Stepping (`hmg.gait`) changes the contact set, so one linearisation cannot hold it: a stepping
+reference carries its own gains (`gain_schedule`), one discounted LQR every 0.18 s about the
+reference's pose, its balance cost taken about the feet in proportion to their planned load, and a
+foot that carries under 15 % linearised as if lifted (its unilateral contacts cannot pull, as a
+linearised contact would). `TrackingExpert.label(data, k)` interpolates between them; in-place
+behaviours keep the one standing gain.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from hmg.balance import STANCE_HALF_WIDTH, Footprint, Statics, a_pose
+from hmg.balance import STANCE_HALF_WIDTH, STANDING_PENETRATION, Footprint, Statics, a_pose
 from hmg.humanoid import SUBSTEPS, Humanoid
 
 FALL_HEAD_HEIGHT = 1.2  # metres; standing head height is about 1.79 m
@@ -41,6 +46,10 @@ class LQRConfig:
     velocity_weight: float = 0.03  # 1.0 amplifies the σ = 0.1 execution noise
     activation_weight: float = 1e-3
     discount: float = 0.99          # moves the neutral translation/yaw modes off the unit circle
+    # A foot grazing the floor makes a stiff, barely controllable contact mode; a gain that answers
+    # it (entries of 10^3: a 1 mrad error saturates the servo) is not used (standing: 25).
+    max_gain: float = 100.0
+    light_load: float = 0.15        # below this share of the weight a foot is linearised as lifted
 
 
 @dataclass
@@ -69,28 +78,39 @@ def standing_equilibrium(humanoid: Humanoid, statics: Statics) -> tuple[np.ndarr
     return q, np.clip(statics.servo_ctrl(q, tau), -1.0, 1.0), feet
 
 
-def lqr_gain(humanoid: Humanoid, statics: Statics, qpos, ctrl, cfg: LQRConfig) -> np.ndarray:
+def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
+              load: dict[str, float] | None = None, ctrl: np.ndarray | None = None,
+              floating: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 0.03 s map (A, B) about the state (qpos, rest, activation `act`) under `ctrl` (= act),
+    and the LQR state cost Q. With `floating` ('l' or 'r') that foot's floor contacts are left out
+    of the linearisation; `load` weights the feet that the centre of mass is balanced over."""
     m, h = humanoid.model, humanoid
     nv, na = m.nv, m.na
     d = humanoid.new_data()
-    h.set_state(d, qpos, act=ctrl)
-    d.ctrl[:] = ctrl
     A = np.zeros((2 * nv + na, 2 * nv + na))
     B = np.zeros((2 * nv + na, m.nu))
-    mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+    geoms = h.sole_geoms[floating] if floating else np.zeros(0, dtype=int)
+    saved = m.geom_contype[geoms].copy(), m.geom_conaffinity[geoms].copy()
+    try:
+        m.geom_contype[geoms], m.geom_conaffinity[geoms] = 0, 0
+        h.set_state(d, qpos, act=act)
+        d.ctrl[:] = act if ctrl is None else ctrl
+        mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+    finally:
+        m.geom_contype[geoms], m.geom_conaffinity[geoms] = saved
     A6, B6 = np.eye(len(A)), np.zeros_like(B)
     for _ in range(SUBSTEPS):  # zero-order hold over one control step
         B6 = A @ B6 + B
         A6 = A @ A6
-    # CoM relative to the mid-point of the feet, horizontal plane, as a function of dq.
+    # CoM relative to the load-weighted feet, horizontal plane, as a function of dq.
     statics.kinematics(qpos)
     jac = np.zeros((3, nv))
     mujoco.mj_jacSubtreeCom(m, statics.d, jac, h.root_body)
     feet_jac = np.zeros((3, nv))
-    for foot in ("lfoot", "rfoot"):
+    for side, share in (load or {"l": 0.5, "r": 0.5}).items():
         jp = np.zeros((3, nv))
-        mujoco.mj_jacBody(m, statics.d, jp, None, h.body_names.index(foot))
-        feet_jac += 0.5 * jp
+        mujoco.mj_jacBody(m, statics.d, jp, None, h.body_names.index(f"{side}foot"))
+        feet_jac += share * jp
     balance = (jac - feet_jac)[:2]
     joint_w = np.zeros(nv)
     for i, name in enumerate(h.joint_names):
@@ -100,10 +120,22 @@ def lqr_gain(humanoid: Humanoid, statics: Statics, qpos, ctrl, cfg: LQRConfig) -
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)
     Q[nv:2 * nv, nv:2 * nv] = cfg.velocity_weight * np.eye(nv)
     Q[2 * nv:, 2 * nv:] = cfg.activation_weight * np.eye(na)
-    R = np.eye(m.nu)
-    g = cfg.discount
-    P = solve_discrete_are(np.sqrt(g) * A6, np.sqrt(g) * B6, Q, R)
-    return np.linalg.solve(R + g * B6.T @ P @ B6, g * B6.T @ P @ A6)
+    return A6, B6, Q
+
+
+def lqr_gain(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig, **kwargs) -> np.ndarray:
+    """The discounted infinite-horizon LQR gain about one state (see `linearise`)."""
+    A, B, Q = linearise(humanoid, statics, qpos, act, cfg, **kwargs)
+    R, g = np.eye(B.shape[1]), cfg.discount
+    P = solve_discrete_are(np.sqrt(g) * A, np.sqrt(g) * B, Q, R)
+    K = np.linalg.solve(R + g * B.T @ P @ B, g * B.T @ P @ A)
+    # Near a singular pencil the solver can return a wrong P without failing: check it.
+    residual = Q + g * A.T @ P @ A - g * A.T @ P @ B @ K - P
+    if not np.abs(residual).max() < 1e-6 * max(1.0, np.abs(P).max()):
+        raise np.linalg.LinAlgError("the discrete Riccati solution does not satisfy its equation")
+    if np.abs(K).max() > cfg.max_gain:
+        raise np.linalg.LinAlgError(f"gain entry {np.abs(K).max():.0f} above {cfg.max_gain:g}")
+    return K
 
 
 def build_standing(humanoid: Humanoid, cfg: LQRConfig = LQRConfig(),
@@ -134,10 +166,28 @@ class Reference:
     qvel: np.ndarray   # (N, nv)
     act: np.ndarray    # (N, 56): the activation that exerts the inverse-dynamics torques
     ctrl: np.ndarray   # (N, 56): the feed-forward ctrl that makes the filtered activation follow act
+    # Stepping: gains linearised along the reference at frames `knots` (linearly interpolated in
+    # between); None for in-place behaviours, which all use the standing gain.
+    knots: np.ndarray | None = None   # (n,) frame indices, increasing
+    gains: np.ndarray | None = None   # (n, 56, 2 nv + na), float32
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {"qpos": self.qpos, "qvel": self.qvel, "act": self.act, "ctrl": self.ctrl}
+        return out if self.gains is None else {**out, "knots": self.knots, "gains": self.gains}
+
+    @staticmethod
+    def load(z) -> "Reference":
+        """From the arrays of an `.expert.npz` (see `arrays`)."""
+        has_gains = "gains" in z
+        return Reference(z["qpos"], z["qvel"], z["act"], z["ctrl"],
+                         z["knots"] if has_gains else None, z["gains"] if has_gains else None)
 
 
-def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: float) -> Reference:
-    """Velocities, accelerations and re-balanced inverse-dynamics activations along a pose sequence."""
+def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: float,
+                stepping: bool = False) -> Reference:
+    """Velocities, accelerations and re-balanced inverse-dynamics activations along a pose sequence.
+    When `stepping`, every re-balance starts from feet pressed in (a foot touching down or lifting
+    off otherwise lets it settle on a balance on one sole edge)."""
     m = humanoid.model
     n = len(qpos)
     qvel = np.zeros((n, m.nv))
@@ -147,8 +197,9 @@ def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: floa
     qvel = 0.5 * (qvel + np.vstack([qvel[:1], qvel[:-1]]))  # central differences
     qacc = np.gradient(qvel, dt, axis=0) if n > 2 else np.zeros_like(qvel)
     balanced, act = np.empty_like(qpos), np.empty((n, m.nu))
+    pressed = np.array([-STANDING_PENETRATION, 0.0, 0.0]) if stepping else None
     for k in range(n):
-        balanced[k], tau = statics.rebalance(qpos[k], qvel[k], qacc[k])
+        balanced[k], tau = statics.rebalance(qpos[k], qvel[k], qacc[k], x0=pressed)
         act[k] = statics.servo_ctrl(balanced[k], tau)
     act = np.clip(act, -1.0, 1.0)
     # ctrl that brings the filtered activation from act[k] to act[k+1] in one control step.
@@ -156,6 +207,32 @@ def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: floa
     nxt = np.vstack([act[1:], act[-1:]])
     ctrl = np.clip((nxt - alpha * act) / (1.0 - alpha), -1.0, 1.0)
     return Reference(balanced, qvel, act, ctrl)
+
+
+def gain_schedule(humanoid: Humanoid, statics: Statics, reference: Reference, left_load: np.ndarray,
+                  every: int, cfg: LQRConfig = LQRConfig()) -> Reference:
+    """The reference with a gain linearised every `every` frames about its pose, activation and
+    feed-forward (frozen-time LQR), the balance cost taken about the feet in proportion to their
+    planned load. (A time-varying Riccati pass along the same maps fell sooner in the clean march.)"""
+    n = len(reference.qpos)
+    knots, gains = [], []
+    for k in sorted(set(range(0, n, every)) | {n - 1}):
+        load = {"l": float(left_load[k]), "r": 1.0 - float(left_load[k])}
+        # A foot about to lift (or just landed) carries almost nothing: it is linearised as if in
+        # the air, since its unilateral contacts cannot pull as linearised contacts would.
+        light = min(load, key=load.get)
+        floating = light if load[light] < cfg.light_load else None
+        try:
+            gains.append(lqr_gain(humanoid, statics, reference.qpos[k], reference.act[k], cfg, load=load,
+                                  ctrl=reference.ctrl[k], floating=floating))
+            knots.append(k)
+        except np.linalg.LinAlgError:
+            # A foot grazing the floor can leave a mode on the unit circle or call for an extreme
+            # gain: the neighbouring knots' gains are interpolated across this frame instead.
+            continue
+    if not knots:
+        raise RuntimeError("no frame of the reference admits an LQR gain")
+    return replace(reference, knots=np.array(knots), gains=np.stack(gains).astype(np.float32))
 
 
 class TrackingExpert:
@@ -169,13 +246,23 @@ class TrackingExpert:
     def frame(self, k: int) -> int:
         return min(max(k, 0), len(self.ref.qpos) - 1)
 
+    def gain(self, k: int) -> np.ndarray:
+        if self.ref.gains is None:
+            return self.K
+        knots = self.ref.knots
+        i = int(np.searchsorted(knots, k, side="right")) - 1
+        if i >= len(knots) - 1:
+            return self.ref.gains[-1]
+        w = (k - knots[i]) / (knots[i + 1] - knots[i])
+        return (1.0 - w) * self.ref.gains[i] + w * self.ref.gains[i + 1]
+
     def label(self, data: mujoco.MjData, k: int) -> np.ndarray:
         k = self.frame(k)
         m, nv, e = self.h.model, self.h.model.nv, self._error
         mujoco.mj_differentiatePos(m, e[:nv], 1.0, self.ref.qpos[k], data.qpos)
         e[nv:2 * nv] = data.qvel - self.ref.qvel[k]
         e[2 * nv:] = data.act - self.ref.act[k]
-        return np.clip(self.ref.ctrl[k] - self.K @ e, -1.0, 1.0)
+        return np.clip(self.ref.ctrl[k] - self.gain(k) @ e, -1.0, 1.0)
 
     def feedforward(self, k: int) -> np.ndarray:
         return self.ref.ctrl[self.frame(k)]

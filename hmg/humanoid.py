@@ -97,6 +97,8 @@ class Humanoid:
         self._torque = sensor_cols(sensor.torque)
         self._end_effectors = sensor_cols(walker.end_effectors_pos_sensors)
         self.foot_geoms = self._geoms_below(("lfoot", "rfoot"))
+        self.sole_geoms = {s: np.array([g for g in self._geoms_below((f"{s}foot",)) if m.geom_contype[g]])
+                           for s in "lr"}
         self.floor_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] == 0])
 
     def _geoms_below(self, body_names) -> np.ndarray:

@@ -27,10 +27,13 @@ def save_table(df: pd.DataFrame, directory: str | os.PathLike, name: str, captio
     return out
 
 
-def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params) -> pd.DataFrame:
-    """Per family: clean and σ-noisy 10-s survival, mean survival, and the feedback share of the label."""
+def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
+                         name: str = "expert_quality") -> pd.DataFrame:
+    """Per family: clean and σ-noisy 10-s survival, mean survival, and the feedback share of the label
+    (plus the expert's CPU cost where the rows carry it, as the candidates' rows do)."""
     per_clip = pd.DataFrame(rows)
     g = per_clip.groupby("family", sort=False)
+    costs = [c for c in ("build_cpu_s", "rollout_cpu_s_per_10s") if c in per_clip]
     table = pd.DataFrame({
         "behaviours": g.size(),
         "clean survival": g["clean_survived"].mean(),
@@ -41,6 +44,7 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params)
         "feed-forward variation": g["feedforward_variation"].mean(),
         "label spread across rollouts": g["label_spread_across_rollouts"].mean(),
         "resampled": g["resamples"].apply(lambda r: int((r > 0).sum())),
+        **{c: g[c].mean() for c in costs},
     }).reset_index()
     total = {
         "family": "all", "behaviours": len(per_clip),
@@ -52,6 +56,7 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params)
         "feed-forward variation": per_clip["feedforward_variation"].mean(),
         "label spread across rollouts": per_clip["label_spread_across_rollouts"].mean(),
         "resampled": int((per_clip["resamples"] > 0).sum()),
+        **{c: per_clip[c].mean() for c in costs},
     }
     table = pd.concat([table, pd.DataFrame([total])], ignore_index=True)
     d = params.data
@@ -61,8 +66,12 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params)
                "|label − feed-forward|; feed-forward variation is its mean |change| from the first "
                "frame; label spread is the std of the clean label across noisy rollouts at equal t. "
                "Target: ≥ 95 % noisy survival overall, every family ≥ 80 %.")
-    save_table(table, directory, "expert_quality", caption)
-    save_table(per_clip, directory, "expert_quality_per_clip", f"Expert quality per behaviour, scale `{params.scale}`.")
+    if costs:
+        caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "
+                    "to build one behaviour's expert and per 10-s rollout (targets ≤ 60 s and ≤ 0.5 s).")
+    save_table(table, directory, name, caption)
+    save_table(per_clip, directory, f"{name}_per_clip", f"Expert quality per behaviour, scale `{params.scale}`"
+               + (" (candidates, not shipped)." if costs else "."))
     return table
 
 

@@ -174,9 +174,8 @@ def _tracked(clip: str, required: bool = True):
                 return None
             raise FileNotFoundError(f"{path}: clip {clip!r} has no expert reference in {_worker['clips_dir']}")
         z = np.load(path)
-        ref = Reference(z["qpos"], z["qvel"], z["act"], z["ctrl"])
         behaviour = C.Behaviour.from_json(str(z["behaviour"]))
-        cache[clip] = track(_worker["h"], _worker["statics"], _worker["standing"], behaviour, ref)
+        cache[clip] = track(_worker["h"], _worker["statics"], _worker["standing"], behaviour, Reference.load(z))
     return cache[clip]
 
 

@@ -23,7 +23,7 @@ def rig(tmp_path_factory):
 
 
 def test_every_family_draws_a_named_deterministic_behaviour():
-    for family in C.FAMILIES:
+    for family in C.IN_PLACE_FAMILIES:
         a = C.sample_behaviour(family, 3, seed=7, duration=8.0)
         assert a == C.sample_behaviour(family, 3, seed=7, duration=8.0)
         assert a.name == f"SYN_{family}_003" and a.n_frames == 268

@@ -1,0 +1,157 @@
+"""Footstep plans and the stepping expert: what the plan promises, and how far the expert gets."""
+import numpy as np
+import pytest
+
+from hmg import clips as C
+from hmg import gait
+from hmg.balance import Footprint, Statics
+from hmg.collect import track
+from hmg.config import LOCOMOTION_FAMILIES
+from hmg.expert import Reference, build_standing, fallen
+from hmg.humanoid import Humanoid
+from hmg.layout import CONTROL_TIMESTEP
+
+STAND = {"l": Footprint(0.0, 0.1, 0.05), "r": Footprint(0.0, -0.1, -0.2)}
+TIMING = gait.Timing()
+
+
+def make_plan(steps):
+    n = int(round(TIMING.seconds(steps) / CONTROL_TIMESTEP)) + 1
+    return gait.plan(STAND, steps, TIMING, n)
+
+
+def airborne(plan, side):
+    return plan.feet[side][:, 3] > 0.0
+
+
+def test_march_plan_lifts_each_foot_in_turn_over_the_other():
+    plan = make_plan((("l", 0.0, 0.1, 0.05), ("r", 0.0, -0.1, -0.2)))
+    for side, stance_load in (("l", 0.0), ("r", 1.0)):
+        up = airborne(plan, side)
+        assert up.sum() * CONTROL_TIMESTEP >= 0.3                # off the floor for at least 0.3 s
+        assert plan.feet[side][:, 3].max() == pytest.approx(TIMING.lift, abs=1e-3)
+        assert np.all(plan.left_load[up] == stance_load)         # the other foot carries all of it
+        stance = "r" if side == "l" else "l"
+        heading = np.array([np.cos(STAND[stance].yaw), np.sin(STAND[stance].yaw)])
+        toward_other = np.array([heading[1], -heading[0]]) * (1.0 if stance == "l" else -1.0)
+        target = (np.array([STAND[stance].x, STAND[stance].y]) + gait.COM_AHEAD * heading
+                  + gait.COM_INWARD * toward_other)
+        np.testing.assert_allclose(plan.com[up], np.tile(target, (up.sum(), 1)), atol=1e-9)
+    assert not (airborne(plan, "l") & airborne(plan, "r")).any()
+    np.testing.assert_allclose(plan.com[-1], [0.0, 0.0], atol=1e-9)  # back between the feet
+    for side in "lr":                                                 # landed where it stood
+        np.testing.assert_allclose(plan.feet[side][-1], [STAND[side].x, STAND[side].y, STAND[side].yaw, 0.0])
+
+
+def test_walk_and_turn_plans_reach_their_footholds():
+    walk = make_plan((("l", 0.12, 0.1, 0.05), ("r", 0.12, -0.1, -0.2)))
+    assert walk.feet["l"][-1, 0] == pytest.approx(0.12) and walk.feet["r"][-1, 0] == pytest.approx(0.12)
+    assert walk.com[-1, 0] == pytest.approx(0.12)
+    angle = 0.25
+    turned = {s: (-STAND[s].y * np.sin(angle), STAND[s].y * np.cos(angle), STAND[s].yaw + angle) for s in "lr"}
+    turn = make_plan((("l", *turned["l"]), ("r", *turned["r"])))
+    assert turn.heading[0] == pytest.approx(0.0) and turn.heading[-1] == pytest.approx(angle)
+
+
+def test_plan_refuses_bad_input():
+    with pytest.raises(ValueError, match="at least one step"):
+        gait.plan(STAND, (), TIMING, 400)
+    with pytest.raises(ValueError, match="2 steps need"):
+        gait.plan(STAND, (("l", 0, 0.1, 0), ("r", 0, -0.1, 0)), TIMING, 100)
+
+
+def test_locomotion_behaviours_are_deterministic_and_last_their_plan():
+    for family in LOCOMOTION_FAMILIES:
+        b = C.sample_behaviour(family, 2, seed=3, duration=7.0)
+        assert b == C.sample_behaviour(family, 2, seed=3, duration=7.0)
+        assert C.Behaviour.from_json(b.to_json()) == b
+        assert len(b.steps) == 2 and not b.channels
+        assert b.duration == pytest.approx(TIMING.seconds(b.steps), abs=CONTROL_TIMESTEP)
+    walk = C.sample_behaviour("walk", 0, 0, 8.0)
+    assert 0.10 <= walk.steps[0][1] <= 0.15 and walk.steps[1][1] == walk.steps[0][1]
+    assert C.shrink(walk).steps[0][1] == pytest.approx(0.7 * walk.steps[0][1])
+    turn = C.sample_behaviour("turn", 0, 0, 8.0)
+    assert turn.steps[0][3] == turn.steps[1][3] and 0.075 <= abs(turn.steps[0][3]) <= 0.15
+
+
+@pytest.fixture(scope="module")
+def march(tmp_path_factory):
+    h = Humanoid()
+    statics = Statics(h)
+    standing = build_standing(h, cache_dir=tmp_path_factory.mktemp("standing"))
+    behaviour = C.sample_behaviour("march", 0, seed=0, duration=8.0)
+    return h, statics, standing, behaviour, track(h, statics, standing, behaviour)
+
+
+def test_single_support_pose_is_flat_footed_with_the_centre_of_mass_on_target(march):
+    h, statics, standing, behaviour, _ = march
+    plan = C.step_plan(standing, behaviour)
+    poses = C.solve_poses(h, statics, standing, behaviour)
+    swing = behaviour.steps[0][0]
+    stance = "r" if swing == "l" else "l"
+    k = int(np.flatnonzero(plan.feet[swing][:, 3] >= TIMING.lift - 1e-9)[0]) // C.KEYFRAME_EVERY * C.KEYFRAME_EVERY
+    statics.kinematics(poses[k])
+    assert np.abs(statics.sole(stance)[:, 2]).max() < 1e-4                 # all 7 points on the floor
+    assert np.abs(statics.sole(swing)[:, 2] - plan.feet[swing][k, 3]).max() < 1e-4  # lifted flat
+    np.testing.assert_allclose(statics.com()[:2], plan.com[k], atol=1e-4)
+
+
+def clean_rollout(h, tracked):
+    """The whole clip with the clean label; per frame whether each foot touches the floor, and the
+    pelvis heading (its forward axis in the ground plane)."""
+    d = h.new_data()
+    tracked.expert.reset(d, 0)
+    touching, heading = [], []
+    for k in range(tracked.behaviour.n_frames - 1):
+        h.step(d, tracked.expert.label(d, k))
+        assert not fallen(h, d), f"{tracked.behaviour.name} fell at {k * CONTROL_TIMESTEP:.2f} s"
+        pairs = list(zip(d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]))
+        touching.append([any((a in h.sole_geoms[s] and b in h.floor_geoms) or (b in h.sole_geoms[s] and a in h.floor_geoms)
+                             for a, b in pairs) for s in "lr"])
+        forward = d.xmat[h.root_body].reshape(3, 3)[:, 2]  # the pelvis's z axis points forward
+        heading.append(np.arctan2(forward[1], forward[0]))
+    return np.array(touching), np.unwrap(heading)
+
+
+def longest_run(mask):
+    """(length, end) of the longest run of True."""
+    best, run, end = 0, 0, 0
+    for i, m in enumerate(mask):
+        run = run + 1 if m else 0
+        if run > best:
+            best, end = run, i + 1
+    return best, end
+
+
+def test_march_lifts_each_foot_clear_and_lands_it_while_the_expert_stays_up(march):
+    h, _, _, behaviour, tracked = march
+    touching, _ = clean_rollout(h, tracked)
+    assert touching[:30].all()  # both feet planted before the first step
+    for i, side in enumerate("lr"):
+        airborne, landed = longest_run(~touching[:, i])
+        assert airborne * CONTROL_TIMESTEP >= 0.3, side           # off the floor for 0.3 s
+        assert touching[landed:landed + 17, i].all(), side        # then down again for 0.5 s
+
+
+def test_turn_changes_the_heading_by_the_planned_angle(march):
+    h, statics, standing, _, _ = march
+    behaviour = C.sample_behaviour("turn", 0, seed=0, duration=8.0)
+    planned = behaviour.steps[0][3]
+    touching, heading = clean_rollout(h, track(h, statics, standing, behaviour))
+    assert all(longest_run(~touching[:, i])[0] * CONTROL_TIMESTEP >= 0.3 for i in range(2))
+    assert abs(heading[-1] - heading[0] - planned) < 0.25 * abs(planned)
+
+
+def test_stepping_reference_keeps_its_gains_through_a_file(march, tmp_path):
+    h, _, standing, behaviour, tracked = march
+    ref = tracked.expert.ref
+    assert ref.gains is not None and ref.gains.shape[1:] == (56, 2 * h.model.nv + h.model.na)
+    np.savez(tmp_path / "ref.npz", **ref.arrays())
+    again = track(h, Statics(h), standing, behaviour, Reference.load(np.load(tmp_path / "ref.npz")))
+    d1, d2 = h.new_data(), h.new_data()
+    tracked.expert.reset(d1, 40)
+    again.expert.reset(d2, 40)
+    for k in (40, 100, 101, 250):  # knots and frames between them
+        np.testing.assert_array_equal(tracked.expert.label(d1, k), again.expert.label(d2, k))
+    a, b = ref.knots[3], ref.knots[4]
+    np.testing.assert_allclose(tracked.expert.gain((a + b) / 2), 0.5 * (ref.gains[3] + ref.gains[4]), atol=1e-6)
