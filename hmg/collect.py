@@ -22,7 +22,7 @@ import shutil
 import sys
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import h5py
@@ -338,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--candidates", nargs="*", default=None, metavar="FAMILY",
                    help="only measure the expert on these families (default: the locomotion ones) "
                         "into the locomotion-quality table; no dataset is written")
+    p.add_argument("--rollouts", type=int, default=8,
+                   help="with --candidates: noisy rollouts per behaviour (default 8)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     params = load_params(args.scale)
@@ -359,6 +361,9 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [f for f in families if f not in FAMILIES]
         if unknown:
             p.error(f"--candidates: unknown {unknown}; expected some of {FAMILIES}")
+        if args.rollouts < 1:
+            p.error(f"--rollouts: expected at least 1, got {args.rollouts}")
+        params = replace(params, data=replace(params.data, quality_rollouts=args.rollouts))
         rows = measure_candidates(params.data, families, paths)
         print(expert_quality_table(rows, paths.figures, params, name="locomotion_quality").to_string())
         return 0

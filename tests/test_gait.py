@@ -155,3 +155,18 @@ def test_stepping_reference_keeps_its_gains_through_a_file(march, tmp_path):
         np.testing.assert_array_equal(tracked.expert.label(d1, k), again.expert.label(d2, k))
     a, b = ref.knots[3], ref.knots[4]
     np.testing.assert_allclose(tracked.expert.gain((a + b) / 2), 0.5 * (ref.gains[3] + ref.gains[4]), atol=1e-6)
+
+
+def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path, capsys):
+    from hmg.collect import main
+
+    with pytest.raises(SystemExit):
+        main(["smoke", "--runs", str(tmp_path), "--candidates", "moonwalk"])
+    assert "unknown ['moonwalk']" in capsys.readouterr().err
+    assert main(["smoke", "--runs", str(tmp_path), "--candidates", "march", "--rollouts", "1"]) == 0
+    figures = tmp_path / "smoke" / "figures"
+    table = (figures / "locomotion_quality.md").read_text()
+    assert "| march " in table and "build_cpu_s" in table and "not shipped" in table
+    rows = (figures / "locomotion_quality_per_clip.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2  # smoke: 1 training + 1 validation behaviour per family
+    assert not (tmp_path / "smoke" / "data").exists()
