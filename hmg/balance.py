@@ -51,14 +51,10 @@ class Statics:
 
     def _sole_geoms(self, side):
         """(geom id, half length along the geom's axis, radius) of the foot's capsules and toe spheres."""
-        h, m = self.h, self.m
-        bodies = {h.body_names.index(f"{side}foot"), h.body_names.index(f"{side}toes")}
-        out = []
-        for g in range(m.ngeom):
-            if m.geom_bodyid[g] in bodies and m.geom_contype[g]:
-                half = m.geom_size[g, 1] if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0
-                out.append((g, half, m.geom_size[g, 0]))
-        return out
+        m = self.m
+        capsule = mujoco.mjtGeom.mjGEOM_CAPSULE
+        return [(g, m.geom_size[g, 1] if m.geom_type[g] == capsule else 0.0, m.geom_size[g, 0])
+                for g in self.h.sole_geoms[side]]
 
     # -- kinematics -----------------------------------------------------------------------
     def sole(self, side: str) -> np.ndarray:
@@ -226,10 +222,7 @@ class Statics:
             torque = self.d.xmat[root].reshape(3, 3) @ f[3:6]  # the free joint's torque is body-frame
             return [f[2] / 100.0, torque[0] / 10.0, torque[1] / 10.0, 0.3 * p[1], 0.3 * p[2]]
 
-        # On one foot, start pressed in: from first touch (no force, no gradient in the tilt) the
-        # solver can settle on a balance on the foot's outer edge.
-        start = np.array([-STANDING_PENETRATION if len(planted) == 1 else 0.0, 0.0, 0.0]) if x0 is None else x0
-        p = least_squares(residual, start, method="lm",
+        p = least_squares(residual, np.zeros(3) if x0 is None else x0, method="lm",
                           x_scale=np.array([1e-4, 1e-3, 1e-3]), xtol=1e-12, ftol=1e-12).x
         q = self._tilted(qpos, p, pivot)
         tau = self.inverse(q, qvel, qacc)

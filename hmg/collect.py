@@ -199,10 +199,16 @@ _worker: dict = {}
 
 def _pool(workers: int, standing: Standing):
     """Worker processes, started fresh with single-threaded BLAS: the stepping expert's Riccati
-    solves run 4x slower when two processes' BLAS threads share two cores."""
+    solves run 3x slower when two processes' BLAS threads share two cores. The variables are set
+    only while the workers start (they read them at import), not for the rest of this process."""
+    saved = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    return mp.get_context("spawn").Pool(max(1, workers), initializer=_init_worker, initargs=(standing,))
+    try:
+        return mp.get_context("spawn").Pool(max(1, workers), initializer=_init_worker, initargs=(standing,))
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def _init_worker(standing: Standing) -> None:

@@ -186,8 +186,8 @@ class Reference:
 def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: float,
                 stepping: bool = False) -> Reference:
     """Velocities, accelerations and re-balanced inverse-dynamics activations along a pose sequence.
-    When `stepping`, every re-balance starts from feet pressed in (a foot touching down or lifting
-    off otherwise lets it settle on a balance on one sole edge)."""
+    When `stepping`, every re-balance starts from feet pressed in: from first touch (no contact
+    force, so no gradient in the tilt) it can settle on a balance on one sole's outer edge."""
     m = humanoid.model
     n = len(qpos)
     qvel = np.zeros((n, m.nv))
@@ -242,19 +242,26 @@ class TrackingExpert:
         self.h, self.ref, self.K = humanoid, reference, standing.gain
         nv = humanoid.model.nv
         self._error = np.zeros(2 * nv + humanoid.model.na)
+        # Stored as float32; widened once here rather than at every control step.
+        self._gains = None if reference.gains is None else reference.gains.astype(np.float64)
 
     def frame(self, k: int) -> int:
         return min(max(k, 0), len(self.ref.qpos) - 1)
 
-    def gain(self, k: int) -> np.ndarray:
-        if self.ref.gains is None:
-            return self.K
+    def _knot(self, k: float) -> tuple[int, float]:
+        """The knot at or before frame k and the weight of the next one."""
         knots = self.ref.knots
         i = int(np.searchsorted(knots, k, side="right")) - 1
         if i >= len(knots) - 1:
-            return self.ref.gains[-1]
-        w = (k - knots[i]) / (knots[i + 1] - knots[i])
-        return (1.0 - w) * self.ref.gains[i] + w * self.ref.gains[i + 1]
+            return len(knots) - 1, 0.0
+        return i, (k - knots[i]) / (knots[i + 1] - knots[i])
+
+    def gain(self, k: float) -> np.ndarray:
+        """The feedback gain at frame k."""
+        if self._gains is None:
+            return self.K
+        i, w = self._knot(k)
+        return self._gains[i] if w == 0.0 else (1.0 - w) * self._gains[i] + w * self._gains[i + 1]
 
     def label(self, data: mujoco.MjData, k: int) -> np.ndarray:
         k = self.frame(k)
@@ -262,7 +269,14 @@ class TrackingExpert:
         mujoco.mj_differentiatePos(m, e[:nv], 1.0, self.ref.qpos[k], data.qpos)
         e[nv:2 * nv] = data.qvel - self.ref.qvel[k]
         e[2 * nv:] = data.act - self.ref.act[k]
-        return np.clip(self.ref.ctrl[k] - self.gain(k) @ e, -1.0, 1.0)
+        if self._gains is None:
+            feedback = self.K @ e
+        else:  # two matrix-vector products instead of an interpolated 56 x 180 matrix
+            i, w = self._knot(k)
+            feedback = self._gains[i] @ e
+            if w:
+                feedback = (1.0 - w) * feedback + w * (self._gains[i + 1] @ e)
+        return np.clip(self.ref.ctrl[k] - feedback, -1.0, 1.0)
 
     def feedforward(self, k: int) -> np.ndarray:
         return self.ref.ctrl[self.frame(k)]

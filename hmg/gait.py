@@ -48,7 +48,6 @@ class Plan:
     com: np.ndarray               # (N, 2)
     left_load: np.ndarray         # (N,): share of the weight on the left foot
     heading: np.ndarray           # (N,): pelvis yaw relative to the standing pose
-    stepping: np.ndarray          # (N,) bool: frames after the first weight shift starts
 
     def footprints(self, k: int) -> dict[str, Footprint]:
         return {s: Footprint(*map(float, self.feet[s][k])) for s in "lr"}
@@ -126,4 +125,4 @@ def plan(stand: dict[str, Footprint], steps: tuple[tuple[str, float, float, floa
     for t0, t1, side, _, _ in swings:  # in the air, the stance foot carries everything
         left_load[(t >= t0) & (t < t1)] = 0.0 if side == "l" else 1.0
     heading = 0.5 * (feet["l"][:, 2] + feet["r"][:, 2]) - yaw0
-    return Plan(feet, com, left_load, heading, t >= timing.start)
+    return Plan(feet, com, left_load, heading)
