@@ -15,7 +15,7 @@ Stepping (`hmg.gait`) changes the contact set, so one linearisation cannot hold 
 reference carries its own gains (`gain_schedule`), one discounted LQR every 0.18 s about the
 reference's pose, its balance cost taken about the feet in proportion to their planned load, and a
 foot that carries under 15 % linearised as if lifted (its unilateral contacts cannot pull, as a
-linearised contact would). `TrackingExpert.label(data, k)` interpolates between them; in-place
+linearised contact would) and its world pose kept by the cost. `TrackingExpert.label(data, k)` interpolates between them; in-place
 behaviours keep the one standing gain.
 """
 from __future__ import annotations
@@ -50,6 +50,10 @@ class LQRConfig:
     # it (entries of 10^3: a 1 mrad error saturates the servo) is not used (standing: 25).
     max_gain: float = 100.0
     light_load: float = 0.15        # below this share of the weight a foot is linearised as lifted
+    # A lifted foot's position and orientation error: without it the LQR lets the swing leg serve
+    # as a counterweight and the foot lands 5-11 cm off its foothold (clean march, then a fall).
+    swing_foot_weight: float = 1000.0
+    swing_foot_rotation_weight: float = 30.0
 
 
 @dataclass
@@ -118,6 +122,10 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
         joint_w[h.dof_idx[i]] = cfg.leg_spine_weight if heavy else cfg.other_joint_weight
     Q = np.zeros_like(A)
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)
+    if floating:  # the foot's world pose: the stance foot stands still
+        jp, jr = np.zeros((3, nv)), np.zeros((3, nv))
+        mujoco.mj_jacBody(m, statics.d, jp, jr, h.body_names.index(f"{floating}foot"))
+        Q[:nv, :nv] += cfg.swing_foot_weight * jp.T @ jp + cfg.swing_foot_rotation_weight * jr.T @ jr
     Q[nv:2 * nv, nv:2 * nv] = cfg.velocity_weight * np.eye(nv)
     Q[2 * nv:, 2 * nv:] = cfg.activation_weight * np.eye(na)
     return A6, B6, Q

@@ -18,7 +18,7 @@ from hmg.balance import Footprint
 from hmg.layout import CONTROL_TIMESTEP
 
 COM_AHEAD = -0.04      # m: over a flat stance foot the pressure centre lies 4 cm behind the sole points' mean
-COM_INWARD = 0.015      # m: noisy marches survive 10/12 (0: 1/12, 0.02: 7/12)
+COM_INWARD = 0.02       # m: of 32 noisy marches 24 (0.015), 27 (0.0175), 28 (0.02), 25 (0.025) survive
 
 
 @dataclass(frozen=True)

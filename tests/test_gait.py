@@ -97,11 +97,11 @@ def test_single_support_pose_is_flat_footed_with_the_centre_of_mass_on_target(ma
 
 
 def clean_rollout(h, tracked):
-    """The whole clip with the clean label; per frame whether each foot touches the floor, and the
-    pelvis heading (its forward axis in the ground plane)."""
+    """The whole clip with the clean label; per frame whether each foot touches the floor, the
+    pelvis heading (its forward axis in the ground plane) and the feet's ground position."""
     d = h.new_data()
     tracked.expert.reset(d, 0)
-    touching, heading = [], []
+    touching, heading, feet = [], [], []
     for k in range(tracked.behaviour.n_frames - 1):
         h.step(d, tracked.expert.label(d, k))
         assert not fallen(h, d), f"{tracked.behaviour.name} fell at {k * CONTROL_TIMESTEP:.2f} s"
@@ -110,7 +110,8 @@ def clean_rollout(h, tracked):
                              for a, b in pairs) for s in "lr"])
         forward = d.xmat[h.root_body].reshape(3, 3)[:, 2]  # the pelvis's z axis points forward
         heading.append(np.arctan2(forward[1], forward[0]))
-    return np.array(touching), np.unwrap(heading)
+        feet.append([d.xpos[h.body_names.index(f"{s}foot"), :2] for s in "lr"])
+    return np.array(touching), np.unwrap(heading), np.array(feet)
 
 
 def longest_run(mask):
@@ -124,20 +125,24 @@ def longest_run(mask):
 
 
 def test_march_lifts_each_foot_clear_and_lands_it_while_the_expert_stays_up(march):
-    h, _, _, behaviour, tracked = march
-    touching, _ = clean_rollout(h, tracked)
+    h, statics, _, behaviour, tracked = march
+    touching, _, feet = clean_rollout(h, tracked)
     assert touching[:30].all()  # both feet planted before the first step
     for i, side in enumerate("lr"):
         airborne, landed = longest_run(~touching[:, i])
         assert airborne * CONTROL_TIMESTEP >= 0.3, side           # off the floor for 0.3 s
         assert touching[landed:landed + 17, i].all(), side        # then down again for 0.5 s
+    # ... where it stood: the swing foot is tracked, not used as a counterweight (5-11 cm off then)
+    statics.kinematics(tracked.expert.ref.qpos[-1])
+    planned = [statics.d.xpos[h.body_names.index(f"{s}foot"), :2] for s in "lr"]
+    assert np.abs(feet[-1] - planned).max() < 0.02
 
 
 def test_turn_changes_the_heading_by_the_planned_angle(march):
     h, statics, standing, _, _ = march
     behaviour = C.sample_behaviour("turn", 0, seed=0, duration=8.0)
     planned = behaviour.steps[0][3]
-    touching, heading = clean_rollout(h, track(h, statics, standing, behaviour))
+    touching, heading, _ = clean_rollout(h, track(h, statics, standing, behaviour))
     assert all(longest_run(~touching[:, i])[0] * CONTROL_TIMESTEP >= 0.3 for i in range(2))
     assert abs(heading[-1] - heading[0] - planned) < 0.25 * abs(planned)
 
