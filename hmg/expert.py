@@ -15,8 +15,8 @@ Stepping (`hmg.gait`) changes the contact set, so one linearisation cannot hold 
 reference carries its own gains (`gain_schedule`), one discounted LQR every 0.18 s about the
 reference's pose, its balance cost taken about the feet in proportion to their planned load, and a
 foot that carries under 15 % linearised as if lifted (its unilateral contacts cannot pull, as a
-linearised contact would) and its world pose kept by the cost. `TrackingExpert.label(data, k)` interpolates between them; in-place
-behaviours keep the one standing gain.
+linearised contact would) and its world pose held by the cost. `TrackingExpert.label(data, k)`
+interpolates between them; in-place behaviours keep the one standing gain.
 """
 from __future__ import annotations
 
