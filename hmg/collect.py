@@ -197,10 +197,13 @@ def quality(h: Humanoid, tracked: Tracked, n_noisy: int, noise: float, seed: int
 _worker: dict = {}
 
 
-def _pool(workers: int, standing: Standing):
-    """Worker processes, started fresh with single-threaded BLAS: the stepping expert's Riccati
-    solves run 3x slower when two processes' BLAS threads share two cores. The variables are set
-    only while the workers start (they read them at import), not for the rest of this process."""
+def _pool(workers: int, clips_dir: Path):
+    """Worker processes sharing the standing equilibrium (cached in `clips_dir`), started fresh
+    with single-threaded BLAS: the stepping expert's Riccati solves run 3x slower when two
+    processes' BLAS threads share two cores. The variables are set only while the workers start
+    (they read them at import), not for the rest of this process."""
+    clips_dir.mkdir(parents=True, exist_ok=True)
+    standing = build_standing(Humanoid(), cache_dir=clips_dir)
     saved = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -255,10 +258,7 @@ def measure_candidates(cfg: DataConfig, families: tuple[str, ...], paths: RunPat
     CPU cost. Nothing is written to the datasets."""
     per_family = cfg.train_per_family + cfg.val_per_family
     jobs = [(C.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg) for f in families for i in range(per_family)]
-    h = Humanoid()
-    paths.clips.mkdir(parents=True, exist_ok=True)
-    standing = build_standing(h, cache_dir=paths.clips)
-    with _pool(cfg.workers, standing) as pool:
+    with _pool(cfg.workers, paths.clips) as pool:
         return list(tqdm(pool.imap(_candidate_job, jobs), total=len(jobs), desc="candidates", disable=not progress))
 
 
@@ -294,10 +294,8 @@ def collect(cfg: DataConfig, paths: RunPaths, progress: bool = True) -> list[dic
     """Build the embedded Small and Large sets; returns one expert-quality row per clip."""
     train, val = C.Catalogue(cfg.families, cfg.train_per_family, cfg.val_per_family, cfg.duration, cfg.seed).draw()
     _start_or_resume(cfg, paths)
-    h = Humanoid()
-    standing = build_standing(h, cache_dir=paths.clips)
     jobs = [(b, cfg, paths) for b in train + val]
-    with _pool(cfg.workers, standing) as pool:
+    with _pool(cfg.workers, paths.clips) as pool:
         rows = list(tqdm(pool.imap(_clip_job, jobs), total=len(jobs), desc="clips", disable=not progress))
     for s in SETS:
         C.write_splits(paths.dataset(s) / "clip_splits", [b.name for b in train], [b.name for b in val])

@@ -110,12 +110,10 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     statics.kinematics(qpos)
     jac = np.zeros((3, nv))
     mujoco.mj_jacSubtreeCom(m, statics.d, jac, h.root_body)
-    feet_jac = np.zeros((3, nv))
-    for side, share in (load or {"l": 0.5, "r": 0.5}).items():
-        jp = np.zeros((3, nv))
-        mujoco.mj_jacBody(m, statics.d, jp, None, h.body_names.index(f"{side}foot"))
-        feet_jac += share * jp
-    balance = (jac - feet_jac)[:2]
+    foot = {side: (np.zeros((3, nv)), np.zeros((3, nv))) for side in "lr"}  # translation, rotation
+    for side, (jp, jr) in foot.items():
+        mujoco.mj_jacBody(m, statics.d, jp, jr, h.body_names.index(f"{side}foot"))
+    balance = (jac - sum(share * foot[side][0] for side, share in (load or {"l": 0.5, "r": 0.5}).items()))[:2]
     joint_w = np.zeros(nv)
     for i, name in enumerate(h.joint_names):
         heavy = any(part in name for part in _SPINE_AND_LEGS)
@@ -123,8 +121,7 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     Q = np.zeros_like(A)
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)
     if floating:  # the foot's world pose: the stance foot stands still
-        jp, jr = np.zeros((3, nv)), np.zeros((3, nv))
-        mujoco.mj_jacBody(m, statics.d, jp, jr, h.body_names.index(f"{floating}foot"))
+        jp, jr = foot[floating]
         Q[:nv, :nv] += cfg.swing_foot_weight * jp.T @ jp + cfg.swing_foot_rotation_weight * jr.T @ jr
     Q[nv:2 * nv, nv:2 * nv] = cfg.velocity_weight * np.eye(nv)
     Q[2 * nv:, 2 * nv:] = cfg.activation_weight * np.eye(na)

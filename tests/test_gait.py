@@ -102,6 +102,7 @@ def clean_rollout(h, tracked):
     d = h.new_data()
     tracked.expert.reset(d, 0)
     touching, heading, feet = [], [], []
+    foot_bodies = [h.body_names.index(f"{s}foot") for s in "lr"]
     for k in range(tracked.behaviour.n_frames - 1):
         h.step(d, tracked.expert.label(d, k))
         assert not fallen(h, d), f"{tracked.behaviour.name} fell at {k * CONTROL_TIMESTEP:.2f} s"
@@ -110,7 +111,7 @@ def clean_rollout(h, tracked):
                              for a, b in pairs) for s in "lr"])
         forward = d.xmat[h.root_body].reshape(3, 3)[:, 2]  # the pelvis's z axis points forward
         heading.append(np.arctan2(forward[1], forward[0]))
-        feet.append([d.xpos[h.body_names.index(f"{s}foot"), :2] for s in "lr"])
+        feet.append(d.xpos[foot_bodies, :2].copy())
     return np.array(touching), np.unwrap(heading), np.array(feet)
 
 
