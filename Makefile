@@ -67,7 +67,8 @@ qualitative: $(NB_DIR)/07_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
 # The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
-# The stepping expert on the locomotion families, measured but not shipped (figures/locomotion_quality.*).
+# The stepping expert on every locomotion family, measured without writing a dataset
+# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml: default has turn).
 locomotion: $(ENV)
 	$(PY) -m hmg.collect $(SCALE) --candidates
 

@@ -46,6 +46,8 @@ REF_LOOKAHEAD = 5        # MoCapAct episodes stop 5 frames before the snippet en
 RSI_MIN_STEPS = 30
 QUALITY_SECONDS = 10.0
 MAX_RESAMPLES = 4
+# Under a scale's root, what is made from its data: discarded when the data is rebuilt.
+DERIVED = ("models", "evaluation", "calibration", "notebooks")
 GAIN_EVERY = 6           # stepping: one LQR gain per 0.18 s of reference, interpolated between
 SETS = ("small", "large")
 GENERATING_MODULES = ("layout", "humanoid", "balance", "gait", "clips", "expert", "collect", "h5layout")
@@ -272,12 +274,14 @@ def fingerprint(cfg: DataConfig) -> str:
 
 
 def _start_or_resume(cfg: DataConfig, paths: RunPaths) -> None:
-    """Resume a collection of the same fingerprint; discard outputs made with other settings or code."""
+    """Resume a collection of the same fingerprint; discard outputs made with other settings or code,
+    and what was trained or evaluated on them (a finished training run is otherwise reused as is)."""
     stamp = paths.root / "DATA_FINGERPRINT"
     key = fingerprint(cfg)
     if stamp.exists() and stamp.read_text().strip() != key:
-        log.warning("%s: parameters or code changed since the last collection; rebuilding", paths.root)
-        for d in (paths.clips, paths.data):
+        log.warning("%s: parameters or code changed since the last collection; rebuilding the data and "
+                    "discarding the models and evaluations made from it (%s)", paths.root, ", ".join(DERIVED))
+        for d in (paths.clips, paths.data, *(paths.root / name for name in DERIVED)):
             shutil.rmtree(d, ignore_errors=True)
     for d in (paths.clips, *(paths.dataset(s) for s in SETS)):
         d.mkdir(parents=True, exist_ok=True)

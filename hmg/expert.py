@@ -49,6 +49,12 @@ class LQRConfig:
     # A foot grazing the floor makes a stiff, barely controllable contact mode; a gain that answers
     # it (entries of 10^3: a 1 mrad error saturates the servo) is not used (standing: 25).
     max_gain: float = 100.0
+
+
+@dataclass(frozen=True)
+class SteppingConfig:
+    """What only a stepping reference's gains use (apart from LQRConfig, so that tuning them leaves
+    the cached standing gain, and with it every in-place behaviour, as it is)."""
     light_load: float = 0.15        # below this share of the weight a foot is linearised as lifted
     # A lifted foot's position and orientation error: without it the LQR lets the swing leg serve
     # as a counterweight and the foot lands 5-11 cm off its foothold (clean march, then a fall).
@@ -84,7 +90,8 @@ def standing_equilibrium(humanoid: Humanoid, statics: Statics) -> tuple[np.ndarr
 
 def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
               load: dict[str, float] | None = None, ctrl: np.ndarray | None = None,
-              floating: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              floating: str | None = None, stepping: SteppingConfig = SteppingConfig(),
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The 0.03 s map (A, B) about the state (qpos, rest, activation `act`) under `ctrl` (= act),
     and the LQR state cost Q. With `floating` ('l' or 'r') that foot's floor contacts are left out
     of the linearisation; `load` weights the feet that the centre of mass is balanced over."""
@@ -122,7 +129,8 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)
     if floating:  # the foot's world pose: the stance foot stands still
         jp, jr = foot[floating]
-        Q[:nv, :nv] += cfg.swing_foot_weight * jp.T @ jp + cfg.swing_foot_rotation_weight * jr.T @ jr
+        Q[:nv, :nv] += (stepping.swing_foot_weight * jp.T @ jp
+                        + stepping.swing_foot_rotation_weight * jr.T @ jr)
     Q[nv:2 * nv, nv:2 * nv] = cfg.velocity_weight * np.eye(nv)
     Q[2 * nv:, 2 * nv:] = cfg.activation_weight * np.eye(na)
     return A6, B6, Q
@@ -215,7 +223,8 @@ def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: floa
 
 
 def gain_schedule(humanoid: Humanoid, statics: Statics, reference: Reference, left_load: np.ndarray,
-                  every: int, cfg: LQRConfig = LQRConfig()) -> Reference:
+                  every: int, cfg: LQRConfig = LQRConfig(),
+                  stepping: SteppingConfig = SteppingConfig()) -> Reference:
     """The reference with a gain linearised every `every` frames about its pose, activation and
     feed-forward (frozen-time LQR), the balance cost taken about the feet in proportion to their
     planned load. (A time-varying Riccati pass along the same maps fell sooner in the clean march.)"""
@@ -226,10 +235,10 @@ def gain_schedule(humanoid: Humanoid, statics: Statics, reference: Reference, le
         # A foot about to lift (or just landed) carries almost nothing: it is linearised as if in
         # the air, since its unilateral contacts cannot pull as linearised contacts would.
         light = min(load, key=load.get)
-        floating = light if load[light] < cfg.light_load else None
+        floating = light if load[light] < stepping.light_load else None
         try:
             gains.append(lqr_gain(humanoid, statics, reference.qpos[k], reference.act[k], cfg, load=load,
-                                  ctrl=reference.ctrl[k], floating=floating))
+                                  ctrl=reference.ctrl[k], floating=floating, stepping=stepping))
             knots.append(k)
         except np.linalg.LinAlgError:
             # A foot grazing the floor can leave a mode on the unit circle or call for an extreme

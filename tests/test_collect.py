@@ -93,7 +93,11 @@ def test_changed_parameters_rebuild(collected, tmp_path):
     small_cfg = DataConfig(**{**CFG.__dict__, "families": ("stand",), "workers": 1})
     collect.collect(small_cfg, one, progress=False)
     assert len(describe(one.dataset("small"))) == 2
+    trained = one.root / "models" / "scratch-small-s0" / "last.pt"  # made from the old data
+    trained.parent.mkdir(parents=True)
+    trained.write_bytes(b"weights")
     collect.collect(DataConfig(**{**small_cfg.__dict__, "noise": 0.05}), one, progress=False)
+    assert not trained.exists()
     with h5py.File(one.dataset("small") / "SYN_stand_000.hdf5", "r") as f:
         name = next(k for k in f if k.startswith("SYN"))
         noise = f[f"{name}/0/actions"][()] - f[f"{name}/0/mean_actions"][()]
