@@ -17,9 +17,11 @@ data:
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay.
-# Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md):
-# dropout 0.1 with lr 3e-4 under-fits in a short budget; fine-tuning at lr 1e-3 beats 3e-4 and peaks by
-# step 600; scratch training gains little beyond 1000 steps. Pretraining keeps 2000 steps (not swept).
+# Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md),
+# chosen on the in-place set and rerun on this one: dropout 0.1 with lr 3e-4 under-fits in a short budget
+# (the worst val MSE, 0.00137); fine-tuning at lr 1e-3 beats 3e-4 (0.00115 vs 0.00134), and 1200 steps
+# end worse than 600 (0.00123); training from scratch for 2000 steps instead of 1000 lowers Large's val
+# MSE by 6 % (0.00121 -> 0.00114) at twice the cost, the recipe keeps 1000. Pretraining: 2000 (not swept).
 # Pretraining runs alone (2 threads); the other runs train study.jobs at a time with one thread each.
 train:
   common: {preset: micro, dropout: 0.0, steps: 2000, batch_size: 64, lr: 1.0e-3, schedule: cosine,

@@ -1,15 +1,17 @@
 """Footstep plans and the stepping expert: what the plan promises, and how far the expert gets."""
 import numpy as np
+import pandas as pd
 import pytest
 
 from hmg import clips as C
 from hmg import gait
 from hmg.balance import Footprint, Statics
 from hmg.collect import track
-from hmg.config import LOCOMOTION_FAMILIES
+from hmg.config import LOCOMOTION_FAMILIES, load_params
 from hmg.expert import Reference, build_standing, fallen
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP
+from hmg.paths import FIGURES
 
 STAND = {"l": Footprint(0.0, 0.1, 0.05), "r": Footprint(0.0, -0.1, -0.2)}
 TIMING = gait.Timing()
@@ -176,3 +178,13 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     rows = (figures / "locomotion_quality_per_clip.csv").read_text().splitlines()
     assert len(rows) == 1 + 2  # smoke: 1 training + 1 validation behaviour per family
     assert not (tmp_path / "smoke" / "data").exists()
+
+
+def test_default_dataset_ships_exactly_the_stepping_families_that_pass():
+    """A stepping family belongs in the default dataset when its expert keeps >= 80 % of the noisy
+    rollouts up in the committed `make locomotion` table, and not otherwise."""
+    table = pd.read_csv(FIGURES / "locomotion_quality.csv").set_index("family").drop("all")
+    assert set(table.index) == set(LOCOMOTION_FAMILIES)
+    passing = set(table.index[table["noisy survival"] >= 0.8])
+    shipped = set(load_params("default").data.families) & set(LOCOMOTION_FAMILIES)
+    assert shipped == passing
