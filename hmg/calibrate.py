@@ -35,7 +35,7 @@ def train_point(scale: str, point: dict, runs: str | None) -> dict:
     spec = S.ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
     extra = {k: v for k, v in point.items() if k not in ("regime", "data", "fraction", "seed")}
     cfg = S.train_config(scale, spec, point.get("seed", 0), paths, **extra)
-    return train(cfg, paths.root / "calibration" / point_name(point), paths, progress=False)
+    return train(cfg, paths.calibration / point_name(point), paths, progress=False)
 
 
 def calibrate(scale: str, runs: str | None = None, progress: bool = True) -> pd.DataFrame:
@@ -64,7 +64,7 @@ def calibrate(scale: str, runs: str | None = None, progress: bool = True) -> pd.
     every = S.clips_of(scale, runs, ["train", "val"])
     rows = []
     for point, record in zip(points, records):
-        run = paths.root / "calibration" / point_name(point)
+        run = paths.calibration / point_name(point)
         log = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines() if l]
         config = json.loads((run / "config.json").read_text())
         completion = R.evaluate(run, val, paths.clips, paper, progress=False)

@@ -46,8 +46,6 @@ REF_LOOKAHEAD = 5        # MoCapAct episodes stop 5 frames before the snippet en
 RSI_MIN_STEPS = 30
 QUALITY_SECONDS = 10.0
 MAX_RESAMPLES = 4
-# Under a scale's root, what is made from its data: discarded when the data is rebuilt.
-DERIVED = ("models", "evaluation", "calibration", "notebooks")
 GAIN_EVERY = 6           # stepping: one LQR gain per 0.18 s of reference, interpolated between
 SETS = ("small", "large")
 GENERATING_MODULES = ("layout", "humanoid", "balance", "gait", "clips", "expert", "collect", "h5layout")
@@ -206,14 +204,13 @@ def _pool(workers: int, clips_dir: Path):
     (they read them at import), not for the rest of this process."""
     clips_dir.mkdir(parents=True, exist_ok=True)
     standing = build_standing(Humanoid(), cache_dir=clips_dir)
-    saved = dict(os.environ)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    unset = [var for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS") if var not in os.environ]
+    os.environ.update(dict.fromkeys(unset, "1"))
     try:
         return mp.get_context("spawn").Pool(max(1, workers), initializer=_init_worker, initargs=(standing,))
     finally:
-        os.environ.clear()
-        os.environ.update(saved)
+        for var in unset:
+            del os.environ[var]
 
 
 def _init_worker(standing: Standing) -> None:
@@ -279,9 +276,10 @@ def _start_or_resume(cfg: DataConfig, paths: RunPaths) -> None:
     stamp = paths.root / "DATA_FINGERPRINT"
     key = fingerprint(cfg)
     if stamp.exists() and stamp.read_text().strip() != key:
+        stale = paths.made_from_data()
         log.warning("%s: parameters or code changed since the last collection; rebuilding the data and "
-                    "discarding the models and evaluations made from it (%s)", paths.root, ", ".join(DERIVED))
-        for d in (paths.clips, paths.data, *(paths.root / name for name in DERIVED)):
+                    "discarding what was made from it (%s)", paths.root, ", ".join(d.name for d in stale))
+        for d in (paths.clips, paths.data, *stale):
             shutil.rmtree(d, ignore_errors=True)
     for d in (paths.clips, *(paths.dataset(s) for s in SETS)):
         d.mkdir(parents=True, exist_ok=True)

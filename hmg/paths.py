@@ -34,6 +34,30 @@ class RunPaths:
         return self.data / name
 
     @property
+    def models(self) -> Path:
+        """Training runs, one directory each."""
+        return self.root / "models"
+
+    @property
+    def evaluation(self) -> Path:
+        """Saved evaluation records."""
+        return self.root / "evaluation"
+
+    @property
+    def calibration(self) -> Path:
+        """`make calibrate`'s training runs."""
+        return self.root / "calibration"
+
+    @property
+    def notebooks(self) -> Path:
+        """Executed notebooks (Make's targets)."""
+        return self.root / "notebooks"
+
+    def made_from_data(self) -> tuple[Path, ...]:
+        """What is trained or evaluated on the data: stale once the data is rebuilt."""
+        return self.models, self.evaluation, self.calibration, self.notebooks
+
+    @property
     def cache(self) -> Path:
         return self.root / "cache"
 

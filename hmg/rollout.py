@@ -373,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else paths.root / "evaluation" / f"{name}-s{cfg.seed}-{args.split}.npz"
+    out = Path(args.out) if args.out else paths.evaluation / f"{name}-s{cfg.seed}-{args.split}.npz"
     save_records(records, out, {"model": name, "split": args.split, "seed": cfg.seed}, config=asdict(cfg))
     lengths_s = np.array([r["length"] for r in records]) * CONTROL_TIMESTEP
     print(json.dumps({"out": str(out), "episodes": len(records), "mean_length_s": float(lengths_s.mean()),

@@ -108,7 +108,7 @@ def train_config(scale: str, spec: ModelSpec, seed: int, paths: RunPaths, **extr
 def run_dir(paths: RunPaths, spec: ModelSpec, seed: int) -> Path:
     from hmg.train import run_name  # noqa: PLC0415
 
-    return paths.root / "models" / run_name(spec.regime, spec.data, spec.fraction, spec.context, seed)
+    return paths.models / run_name(spec.regime, spec.data, spec.fraction, spec.context, seed)
 
 
 # -- 01 data --------------------------------------------------------------------------------------------
@@ -252,7 +252,7 @@ def _evaluate(scale: str, names, seeds, runs, progress, condition: str, clips_of
     jobs = [("expert", 0, None)] + [(n, s, run_dir(paths, MODELS[n], s)) for n in names for s in study.seeds_of(n, seeds)]
     out = {}
     for name, seed, model in jobs:
-        path = paths.root / "evaluation" / f"{name}-s{seed}-{condition}.npz"
+        path = paths.evaluation / f"{name}-s{seed}-{condition}.npz"
         config = {"protocol": asdict(cfg),
                   "trained": None if model is None else json.loads((model / "record.json").read_text())}
         if not (path.exists() and R.load_meta(path).get("config") == config):

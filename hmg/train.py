@@ -440,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config_from_params(args.regime, args.scale, overrides)
         paths = RunPaths.for_scale(args.scale, args.runs)
-        out = Path(args.out) if args.out else paths.root / "models" / cfg.run_name()
+        out = Path(args.out) if args.out else paths.models / cfg.run_name()
         record = train(cfg, out, paths, progress=not args.quiet)
     except (TrainingError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
