@@ -143,12 +143,14 @@ class Statics:
               pelvis_z: float | None, upright: np.ndarray = UPRIGHT_QUAT,
               free_yaw: bool = False, iterations: int = 100,
               free_joints: tuple[str, ...] = (),
-              roll_weight: float = 0.3) -> tuple[np.ndarray, float]:
+              roll_weight: float = 0.3,
+              preferences: dict[str, tuple[float, float]] | None = None) -> tuple[np.ndarray, float]:
         """Legs and root such that both soles lie flat on their footprints, the centre of mass is at
         `com_xy` and the pelvis at `pelvis_z` (free if None); the upper body stays as in `qpos`.
         With `free_yaw` the feet keep the heading that suits the leg joints' nominal angles.
         `free_joints` may move too (stepping frees the spine's lateral bend), and a low
         `roll_weight` lets the pelvis roll, which a leg without ankle roll needs in single support.
+        `preferences` (joint -> (angle, weight)) replaces a moving joint's soft pull.
         Levenberg-Marquardt on analytic Jacobians. Returns the pose and the largest hard-constraint
         error (metres)."""
         m, h = self.m, self.h
@@ -157,8 +159,12 @@ class Statics:
         dofs = np.r_[np.arange(6), h.dof_idx[joints]]
         lo, hi = h.joint_range[joints].T
         # Soft: legs near their nominal angles, the freed joints near where they start.
-        q_soft = (joints, np.r_[self.leg_nominal, qpos[h.qpos_idx[extra]]],
-                  np.r_[np.full(len(self.leg), 0.03), np.full(len(extra), FREE_JOINT_WEIGHT)])
+        nominal = np.r_[self.leg_nominal, qpos[h.qpos_idx[extra]]]
+        weight = np.r_[np.full(len(self.leg), 0.03), np.full(len(extra), FREE_JOINT_WEIGHT)]
+        for joint, (angle, w) in (preferences or {}).items():
+            i = int(np.flatnonzero(joints == h.joint_names.index(joint))[0])
+            nominal[i], weight[i] = angle, w
+        q_soft = (joints, nominal, weight)
         args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs, q_soft, roll_weight)
         q = qpos.copy()
         r, J, err = self._ik_residual(q, *args)

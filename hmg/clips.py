@@ -30,6 +30,14 @@ SNIPPET_OVERLAP = 33
 SPINE = ("lowerback", "upperback", "thorax")
 SPINE_ROLL = tuple(f"{j}rz" for j in SPINE)
 STEPPING_ROLL_WEIGHT = 0.03   # pelvis roll, 10x looser than the other root rotations
+# Stepping keeps the ankle's twist (footrz, whose axis is tilted 11 degrees from the vertical, so the
+# IK flattens a sole with it) 0.25 rad inside its limit: left free, the IK puts it at 0.32 of 0.35 rad,
+# where the position servo can exert only about 1 N m toward the limit while single support needs
+# 5 N m more (its activation is clipped, no feedback is left that way and the body drifts over the
+# swing side). Knees bent a little take over the flattening. Measured on 10-s rollouts at σ = 0.1:
+# march 25/32 -> 31/32 (and 73/80 on other behaviours and seeds), turn 32/32.
+STEPPING_PREFERENCES = {"lfootrz": (0.1, 3.0), "rfootrz": (-0.1, 3.0), "ltibiarx": (0.3, 0.03),
+                        "rtibiarx": (0.3, 0.03)}
 TIMING = gait.Timing()
 NECK = ("lowerneck", "upperneck", "head")
 
@@ -265,7 +273,7 @@ def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behav
         else:
             q, err = statics.solve(q, plan.footprints(k), plan.com[k] + com[k], None,
                                    upright=_facing(plan.heading[k]), free_joints=SPINE_ROLL,
-                                   roll_weight=STEPPING_ROLL_WEIGHT)
+                                   roll_weight=STEPPING_ROLL_WEIGHT, preferences=STEPPING_PREFERENCES)
         if err > 2e-3:
             raise InfeasibleBehaviour(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
         key_poses.append(q)

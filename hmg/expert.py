@@ -240,7 +240,7 @@ def gain_schedule(humanoid: Humanoid, statics: Statics, reference: Reference, le
             gains.append(lqr_gain(humanoid, statics, reference.qpos[k], reference.act[k], cfg, load=load,
                                   ctrl=reference.ctrl[k], floating=floating, stepping=stepping))
             knots.append(k)
-        except np.linalg.LinAlgError:
+        except (np.linalg.LinAlgError, ValueError):  # ValueError: scipy's QZ reordering failed
             # A foot grazing the floor can leave a mode on the unit circle or call for an extreme
             # gain: the neighbouring knots' gains are interpolated across this frame instead.
             continue

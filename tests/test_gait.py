@@ -100,10 +100,10 @@ def test_single_support_pose_is_flat_footed_with_the_centre_of_mass_on_target(ma
 
 def clean_rollout(h, tracked):
     """The whole clip with the clean label; per frame whether each foot touches the floor, the
-    pelvis heading (its forward axis in the ground plane) and the feet's ground position."""
+    pelvis heading (its forward axis in the ground plane), the feet's and the pelvis's ground position."""
     d = h.new_data()
     tracked.expert.reset(d, 0)
-    touching, heading, feet = [], [], []
+    touching, heading, feet, pelvis = [], [], [], []
     foot_bodies = [h.body_names.index(f"{s}foot") for s in "lr"]
     for k in range(tracked.behaviour.n_frames - 1):
         h.step(d, tracked.expert.label(d, k))
@@ -114,7 +114,8 @@ def clean_rollout(h, tracked):
         forward = d.xmat[h.root_body].reshape(3, 3)[:, 2]  # the pelvis's z axis points forward
         heading.append(np.arctan2(forward[1], forward[0]))
         feet.append(d.xpos[foot_bodies, :2].copy())
-    return np.array(touching), np.unwrap(heading), np.array(feet)
+        pelvis.append(d.xpos[h.root_body, :2].copy())
+    return np.array(touching), np.unwrap(heading), np.array(feet), np.array(pelvis)
 
 
 def longest_run(mask):
@@ -129,7 +130,7 @@ def longest_run(mask):
 
 def test_march_lifts_each_foot_clear_and_lands_it_while_the_expert_stays_up(march):
     h, statics, _, behaviour, tracked = march
-    touching, _, feet = clean_rollout(h, tracked)
+    touching, _, feet, _ = clean_rollout(h, tracked)
     assert touching[:30].all()  # both feet planted before the first step
     for i, side in enumerate("lr"):
         airborne, landed = longest_run(~touching[:, i])
@@ -145,9 +146,32 @@ def test_turn_changes_the_heading_by_the_planned_angle(march):
     h, statics, standing, _, _ = march
     behaviour = C.sample_behaviour("turn", 0, seed=0, duration=8.0)
     planned = behaviour.steps[0][3]
-    touching, heading, _ = clean_rollout(h, track(h, statics, standing, behaviour))
+    touching, heading, _, _ = clean_rollout(h, track(h, statics, standing, behaviour))
     assert all(longest_run(~touching[:, i])[0] * CONTROL_TIMESTEP >= 0.3 for i in range(2))
     assert abs(heading[-1] - heading[0] - planned) < 0.25 * abs(planned)
+
+
+def test_walk_moves_the_pelvis_forward_by_the_planned_distance(march):
+    h, statics, standing, _, _ = march
+    behaviour = C.sample_behaviour("walk", 0, seed=0, duration=8.0)
+    planned = behaviour.steps[0][1]
+    touching, _, _, pelvis = clean_rollout(h, track(h, statics, standing, behaviour))
+    assert all(longest_run(~touching[:, i])[0] * CONTROL_TIMESTEP >= 0.3 for i in range(2))
+    assert abs(pelvis[-1, 0] - pelvis[0, 0] - planned) < 0.25 * planned
+    assert abs(pelvis[-1, 1] - pelvis[0, 1]) < 0.25 * planned  # forward, not sideways
+
+
+def test_single_support_leaves_the_stance_ankle_servo_room_to_push(march):
+    """The stance foot's twist joint (footrz) carries part of the roll moment of one-leg stance:
+    near its limit its servo saturates (activation clipped at 1), the feed-forward is short and no
+    feedback is left in that direction."""
+    h, _, standing, behaviour, tracked = march
+    plan = C.step_plan(standing, behaviour)
+    actuators = [h.actuator_names.index(f"{s}footrz") for s in "lr"]
+    for i, side in enumerate("lr"):
+        alone = plan.left_load == (1.0 if side == "l" else 0.0)  # the other foot in the air
+        assert alone.sum() > 10
+        assert np.abs(tracked.expert.ref.act[alone, actuators[i]]).max() < 0.97, side
 
 
 def test_stepping_reference_keeps_its_gains_through_a_file(march, tmp_path):
