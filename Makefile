@@ -68,7 +68,7 @@ figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
 # The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
 # The stepping expert on every locomotion family, measured without writing a dataset
-# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml: default has turn).
+# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml: default has march and turn).
 locomotion: $(ENV)
 	$(PY) -m hmg.collect $(SCALE) --candidates
 

@@ -142,21 +142,25 @@ def test_march_lifts_each_foot_clear_and_lands_it_while_the_expert_stays_up(marc
     assert np.abs(feet[-1] - planned).max() < 0.02
 
 
-def test_turn_changes_the_heading_by_the_planned_angle(march):
+def stepped(march, family):
+    """A clean rollout of `family`'s first behaviour that lifts each foot for 0.3 s: (behaviour,
+    heading, pelvis) as `clean_rollout` gives them."""
     h, statics, standing, _, _ = march
-    behaviour = C.sample_behaviour("turn", 0, seed=0, duration=8.0)
-    planned = behaviour.steps[0][3]
-    touching, heading, _, _ = clean_rollout(h, track(h, statics, standing, behaviour))
+    behaviour = C.sample_behaviour(family, 0, seed=0, duration=8.0)
+    touching, heading, _, pelvis = clean_rollout(h, track(h, statics, standing, behaviour))
     assert all(longest_run(~touching[:, i])[0] * CONTROL_TIMESTEP >= 0.3 for i in range(2))
+    return behaviour, heading, pelvis
+
+
+def test_turn_changes_the_heading_by_the_planned_angle(march):
+    behaviour, heading, _ = stepped(march, "turn")
+    planned = behaviour.steps[0][3]
     assert abs(heading[-1] - heading[0] - planned) < 0.25 * abs(planned)
 
 
 def test_walk_moves_the_pelvis_forward_by_the_planned_distance(march):
-    h, statics, standing, _, _ = march
-    behaviour = C.sample_behaviour("walk", 0, seed=0, duration=8.0)
+    behaviour, _, pelvis = stepped(march, "walk")
     planned = behaviour.steps[0][1]
-    touching, _, _, pelvis = clean_rollout(h, track(h, statics, standing, behaviour))
-    assert all(longest_run(~touching[:, i])[0] * CONTROL_TIMESTEP >= 0.3 for i in range(2))
     assert abs(pelvis[-1, 0] - pelvis[0, 0] - planned) < 0.25 * planned
     assert abs(pelvis[-1, 1] - pelvis[0, 1]) < 0.25 * planned  # forward, not sideways
 
