@@ -66,12 +66,12 @@ metrics:     $(NB_DIR)/06_metrics.ipynb
 qualitative: $(NB_DIR)/07_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
-# The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
 # The stepping expert on every locomotion family, measured without writing a dataset
-# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml: default has march and turn).
+# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships).
 locomotion: $(ENV)
 	$(PY) -m hmg.collect $(SCALE) --candidates
 
+# The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
 calibrate: $(RUNS)/data/.done
 	$(PY) -m hmg.calibrate --scale $(SCALE)
 
