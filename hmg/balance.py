@@ -130,12 +130,16 @@ class Statics:
         mujoco.mju_negQuat(rel, upright)
         mujoco.mju_mulQuat(rel, rel, q[3:7])
         mujoco.mju_quat2Vel(rotvec, rel, 1.0)
-        joints, nominal, weight = q_soft
+        # Bounded joints are pushed back by how far they are outside their (low, high).
+        joints, nominal, weight, bounded, low, high, bound_weight = q_soft
+        angles = q[h.qpos_idx[joints]]
+        outside = angles[bounded] - np.clip(angles[bounded], low, high)
         root_w = np.array([0.3, 0.3, roll_weight])
-        soft = np.r_[root_w * rotvec, weight * (q[h.qpos_idx[joints]] - nominal)]
+        soft = np.r_[root_w * rotvec, weight * (angles - nominal), bound_weight * outside]
         J_soft = np.zeros((len(soft), len(dofs)))
         J_soft[0:3, 3:6] = np.diag(root_w)
-        J_soft[3:, 6:] = np.diag(weight)
+        J_soft[3:3 + len(joints), 6:] = np.diag(weight)
+        J_soft[3 + len(joints) + np.arange(len(bounded)), 6 + bounded] = bound_weight * (outside != 0.0)
         J = np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
         return np.r_[100.0 * hard, soft], J, float(np.abs(hard).max())
 
@@ -144,13 +148,15 @@ class Statics:
               free_yaw: bool = False, iterations: int = 100,
               free_joints: tuple[str, ...] = (),
               roll_weight: float = 0.3,
-              preferences: dict[str, tuple[float, float]] | None = None) -> tuple[np.ndarray, float]:
+              preferences: dict[str, tuple[float, float]] | None = None,
+              bounds: dict[str, tuple[float, float, float]] | None = None) -> tuple[np.ndarray, float]:
         """Legs and root such that both soles lie flat on their footprints, the centre of mass is at
         `com_xy` and the pelvis at `pelvis_z` (free if None); the upper body stays as in `qpos`.
         With `free_yaw` the feet keep the heading that suits the leg joints' nominal angles.
         `free_joints` may move too (stepping frees the spine's lateral bend), and a low
         `roll_weight` lets the pelvis roll, which a leg without ankle roll needs in single support.
-        `preferences` (joint -> (angle, weight)) replaces a moving joint's soft pull.
+        `preferences` (joint -> (angle, weight)) replaces a moving joint's soft pull; `bounds`
+        (joint -> (low, high, weight)) adds a soft wall on each side of the range a joint should keep.
         Levenberg-Marquardt on analytic Jacobians. Returns the pose and the largest hard-constraint
         error (metres)."""
         m, h = self.m, self.h
@@ -161,10 +167,20 @@ class Statics:
         # Soft: legs near their nominal angles, the freed joints near where they start.
         nominal = np.r_[self.leg_nominal, qpos[h.qpos_idx[extra]]]
         weight = np.r_[np.full(len(self.leg), 0.03), np.full(len(extra), FREE_JOINT_WEIGHT)]
+        moved = [h.joint_names[j] for j in joints]
+
+        def position(joint: str) -> int:
+            if joint not in moved:
+                raise ValueError(f"{joint!r} is not moved by the IK; expected a leg joint or one of "
+                                 f"free_joints {free_joints}")
+            return moved.index(joint)
+
         for joint, (angle, w) in (preferences or {}).items():
-            i = int(np.flatnonzero(joints == h.joint_names.index(joint))[0])
-            nominal[i], weight[i] = angle, w
-        q_soft = (joints, nominal, weight)
+            nominal[position(joint)], weight[position(joint)] = angle, w
+        bounds = bounds or {}
+        bounded = np.array([position(j) for j in bounds], dtype=int)
+        low, high, bound_weight = (np.array([b[i] for b in bounds.values()], dtype=float) for i in range(3))
+        q_soft = (joints, nominal, weight, bounded, low, high, bound_weight)
         args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs, q_soft, roll_weight)
         q = qpos.copy()
         r, J, err = self._ik_residual(q, *args)

@@ -34,10 +34,14 @@ STEPPING_ROLL_WEIGHT = 0.03   # pelvis roll, 10x looser than the other root rota
 # IK flattens a sole with it) 0.25 rad inside its limit: left free, the IK puts it at 0.32 of 0.35 rad,
 # where the position servo can exert only about 1 N m toward the limit while single support needs
 # 5 N m more (its activation is clipped, no feedback is left that way and the body drifts over the
-# swing side). Knees bent a little take over the flattening. Measured on 10-s rollouts at σ = 0.1:
-# march 25/32 -> 31/32 (and 73/80 on other behaviours and seeds), turn 32/32.
-STEPPING_PREFERENCES = {"lfootrz": (0.1, 3.0), "rfootrz": (-0.1, 3.0), "ltibiarx": (0.3, 0.03),
-                        "rtibiarx": (0.3, 0.03)}
+# swing side). A bound, not a pull to one angle: a foot set wide (a side step) needs the twist the
+# other way, and pulled to 0.1 rad there the IK straightens the knees onto their limit, stalls 0.8 mm
+# off flat and bends the spine until the pelvis and upper back collide; the knees therefore stay bent
+# by 0.2 rad at least. make locomotion (5 behaviours x 8 noisy): with the pull, march 36/40, turn
+# 36/40, walk 24/40, side step 0/40 (clean 0/5); with these bounds 36, 36, 22 and 5/40 (clean 5/5).
+STEPPING_BOUNDS = {"lfootrz": (-np.inf, 0.1, 3.0), "rfootrz": (-0.1, np.inf, 3.0),
+                   "ltibiarx": (0.2, np.inf, 1.0), "rtibiarx": (0.2, np.inf, 1.0)}
+STEPPING_PREFERENCES = {"ltibiarx": (0.3, 0.03), "rtibiarx": (0.3, 0.03)}  # knees a little bent
 TIMING = gait.Timing()
 NECK = ("lowerneck", "upperneck", "head")
 
@@ -273,7 +277,8 @@ def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behav
         else:
             q, err = statics.solve(q, plan.footprints(k), plan.com[k] + com[k], None,
                                    upright=_facing(plan.heading[k]), free_joints=SPINE_ROLL,
-                                   roll_weight=STEPPING_ROLL_WEIGHT, preferences=STEPPING_PREFERENCES)
+                                   roll_weight=STEPPING_ROLL_WEIGHT, preferences=STEPPING_PREFERENCES,
+                                   bounds=STEPPING_BOUNDS)
         if err > 2e-3:
             raise InfeasibleBehaviour(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
         key_poses.append(q)

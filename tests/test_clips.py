@@ -1,4 +1,6 @@
 """Synthetic behaviours: deterministic, planted, and real dm_control mocap clips."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from dm_control import composer
@@ -61,6 +63,33 @@ def test_ik_keeps_feet_flat_and_centre_of_mass_on_target(rig):
             assert abs(fp.x - standing.feet[side].x) < 1e-4 and abs(fp.y - standing.feet[side].y) < 1e-4
         np.testing.assert_allclose(statics.com()[:2], com0 + com[k], atol=1e-4)
         assert statics.d.xpos[h.root_body, 2] == pytest.approx(pelvis[k], abs=1e-4)
+
+
+def test_a_wide_stance_keeps_both_soles_flat_on_bent_knees(rig):
+    """A side step's stance (one foot 9 cm out) under the stepping IK: without the knee bound the
+    knees straighten onto their limit and the IK stalls 0.8 mm off flat."""
+    h, statics, standing = rig
+    feet = dict(standing.feet, r=replace(standing.feet["r"], y=standing.feet["r"].y - 0.09))
+    centre = 0.5 * np.array([feet["l"].x + feet["r"].x, feet["l"].y + feet["r"].y])
+    q, err = statics.solve(standing.qpos, feet, centre, None, free_joints=C.SPINE_ROLL,
+                           roll_weight=C.STEPPING_ROLL_WEIGHT, preferences=C.STEPPING_PREFERENCES,
+                           bounds=C.STEPPING_BOUNDS)
+    assert err < 1e-5
+    statics.kinematics(q)
+    for side in "lr":
+        assert np.abs(statics.sole(side)[:, 2] - feet[side].z).max() < 1e-5
+    for joint, (low, high, _) in C.STEPPING_BOUNDS.items():
+        angle = q[h.qpos_idx[h.joint_names.index(joint)]]
+        assert low - 0.02 < angle < high + 0.02, joint
+
+
+def test_ik_refuses_a_preference_on_a_joint_it_does_not_move(rig):
+    h, statics, standing = rig
+    centre = np.zeros(2)
+    with pytest.raises(ValueError, match="'lowerbackrz' is not moved by the IK"):
+        statics.solve(standing.qpos, standing.feet, centre, None, bounds={"lowerbackrz": (-0.1, 0.1, 1.0)})
+    with pytest.raises(ValueError, match="'lhumerusrz' is not moved by the IK"):
+        statics.solve(standing.qpos, standing.feet, centre, None, preferences={"lhumerusrz": (0.0, 1.0)})
 
 
 def test_mocap_file_loads_in_dm_control_tracking(rig, tmp_path):
