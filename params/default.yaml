@@ -21,7 +21,7 @@ data:
 # chosen on the in-place set and rerun on this one (75 behaviours): dropout 0.1 with lr 3e-4 under-fits
 # in a short budget (val MSE 0.00133, the worst); fine-tuning at lr 1e-3 beats 3e-4 (0.00112 vs 0.00135).
 # Twice the steps lower the val MSE of fine-tuning (1200: 0.00105) and of scratch training on Large
-# (2000: 0.00099 vs 0.00110) but not their motion completion (13.6 vs 14.6 s, 13.1 vs 13.4 s); the recipe
+# (2000: 0.00100 vs 0.00110) but not their motion completion (13.6 vs 14.6 s, 13.3 vs 13.4 s); the recipe
 # keeps 600 and 1000, the same budget rule for both. Pretraining: 2000 (not swept).
 # Pretraining runs alone (2 threads); the other runs train study.jobs at a time with one thread each.
 train:
