@@ -37,6 +37,20 @@ class Footprint:
     z: float = 0.0
 
 
+@dataclass(frozen=True)
+class _SoftTerms:
+    """The IK's soft terms on the joints it moves (`joints`, indices into the joint names): a pull
+    of each to `nominal` with `weight`, and for the positions `bounded` (into `joints`) a wall of
+    `bound_weight` outside (`low`, `high`)."""
+    joints: np.ndarray
+    nominal: np.ndarray
+    weight: np.ndarray
+    bounded: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    bound_weight: np.ndarray
+
+
 class Statics:
     """IK, centre of mass and inverse dynamics on a private MjData of the humanoid's model."""
 
@@ -96,7 +110,8 @@ class Statics:
                 jacs.append(jp)
         return np.array(jacs)
 
-    def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs, q_soft, roll_weight):
+    def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs, soft_terms: _SoftTerms,
+                     roll_weight):
         """Weighted residual (hard constraints x100, then soft preferences), its Jacobian over
         `dofs`, and the largest hard-constraint error."""
         m, h = self.m, self.h
@@ -131,15 +146,15 @@ class Statics:
         mujoco.mju_mulQuat(rel, rel, q[3:7])
         mujoco.mju_quat2Vel(rotvec, rel, 1.0)
         # Bounded joints are pushed back by how far they are outside their (low, high).
-        joints, nominal, weight, bounded, low, high, bound_weight = q_soft
-        angles = q[h.qpos_idx[joints]]
-        outside = angles[bounded] - np.clip(angles[bounded], low, high)
+        t = soft_terms
+        angles = q[h.qpos_idx[t.joints]]
+        outside = angles[t.bounded] - np.clip(angles[t.bounded], t.low, t.high)
         root_w = np.array([0.3, 0.3, roll_weight])
-        soft = np.r_[root_w * rotvec, weight * (angles - nominal), bound_weight * outside]
+        soft = np.r_[root_w * rotvec, t.weight * (angles - t.nominal), t.bound_weight * outside]
         J_soft = np.zeros((len(soft), len(dofs)))
         J_soft[0:3, 3:6] = np.diag(root_w)
-        J_soft[3:3 + len(joints), 6:] = np.diag(weight)
-        J_soft[3 + len(joints) + np.arange(len(bounded)), 6 + bounded] = bound_weight * (outside != 0.0)
+        J_soft[3:3 + len(t.joints), 6:] = np.diag(t.weight)
+        J_soft[3 + len(t.joints) + np.arange(len(t.bounded)), 6 + t.bounded] = t.bound_weight * (outside != 0.0)
         J = np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
         return np.r_[100.0 * hard, soft], J, float(np.abs(hard).max())
 
@@ -176,12 +191,13 @@ class Statics:
             return moved.index(joint)
 
         for joint, (angle, w) in (preferences or {}).items():
-            nominal[position(joint)], weight[position(joint)] = angle, w
+            i = position(joint)
+            nominal[i], weight[i] = angle, w
         bounds = bounds or {}
         bounded = np.array([position(j) for j in bounds], dtype=int)
         low, high, bound_weight = (np.array([b[i] for b in bounds.values()], dtype=float) for i in range(3))
-        q_soft = (joints, nominal, weight, bounded, low, high, bound_weight)
-        args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs, q_soft, roll_weight)
+        soft_terms = _SoftTerms(joints, nominal, weight, bounded, low, high, bound_weight)
+        args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs, soft_terms, roll_weight)
         q = qpos.copy()
         r, J, err = self._ik_residual(q, *args)
         damping = 1e-4

@@ -254,6 +254,16 @@ def _facing(heading: float) -> np.ndarray:
     return out
 
 
+def solve_stepping_pose(statics: Statics, qpos: np.ndarray, feet: dict, com_xy: np.ndarray,
+                        heading: float = 0.0) -> tuple[np.ndarray, float]:
+    """The stepping IK (`Statics.solve` with the spine's lateral bend and the pelvis roll free, the
+    knees kept bent and the ankle twist bounded) for one frame: feet where `feet` say, the centre of
+    mass at `com_xy`, the pelvis free in height and facing `heading`."""
+    return statics.solve(qpos, feet, com_xy, None, upright=_facing(heading), free_joints=SPINE_ROLL,
+                         roll_weight=STEPPING_ROLL_WEIGHT, preferences=STEPPING_PREFERENCES,
+                         bounds=STEPPING_BOUNDS)
+
+
 def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behaviour) -> np.ndarray:
     """qpos per frame: IK at keyframes (warm-started), linear interpolation in between. Stepping
     frees the spine's lateral bend and the pelvis roll, which single support needs (the ankle has
@@ -275,10 +285,7 @@ def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behav
         if plan is None:
             q, err = statics.solve(q, standing.feet, com0 + com[k], pelvis[k])
         else:
-            q, err = statics.solve(q, plan.footprints(k), plan.com[k] + com[k], None,
-                                   upright=_facing(plan.heading[k]), free_joints=SPINE_ROLL,
-                                   roll_weight=STEPPING_ROLL_WEIGHT, preferences=STEPPING_PREFERENCES,
-                                   bounds=STEPPING_BOUNDS)
+            q, err = solve_stepping_pose(statics, q, plan.footprints(k), plan.com[k] + com[k], plan.heading[k])
         if err > 2e-3:
             raise InfeasibleBehaviour(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
         key_poses.append(q)

@@ -34,7 +34,7 @@ from hmg.balance import STANCE_HALF_WIDTH, STANDING_PENETRATION, Footprint, Stat
 from hmg.humanoid import SUBSTEPS, Humanoid
 
 FALL_HEAD_HEIGHT = 1.2  # metres; standing head height is about 1.79 m
-_SPINE_AND_LEGS = ("femur", "tibia", "foot", "toes", "lowerback", "upperback", "thorax")
+LEG_AND_SPINE_PARTS = ("femur", "tibia", "foot", "toes", "lowerback", "upperback", "thorax")
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     balance = (jac - sum(share * foot[side][0] for side, share in (load or {"l": 0.5, "r": 0.5}).items()))[:2]
     joint_w = np.zeros(nv)
     for i, name in enumerate(h.joint_names):
-        heavy = any(part in name for part in _SPINE_AND_LEGS)
+        heavy = any(part in name for part in LEG_AND_SPINE_PARTS)
         joint_w[h.dof_idx[i]] = cfg.leg_spine_weight if heavy else cfg.other_joint_weight
     Q = np.zeros_like(A)
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)

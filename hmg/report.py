@@ -32,39 +32,34 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
     """Per family: clean and σ-noisy 10-s survival, mean survival, and the feedback share of the label
     (plus the expert's CPU cost where the rows carry it, as the candidates' rows do)."""
     per_clip = pd.DataFrame(rows)
-    g = per_clip.groupby("family", sort=False)
     costs = [c for c in ("build_cpu_s", "rollout_cpu_s_per_10s") if c in per_clip]
-    table = pd.DataFrame({
-        "behaviours": g.size(),
-        "clean survival": g["clean_survived"].mean(),
-        "noisy survived": g["noisy_survived"].sum().astype(str) + "/" + g["noisy_rollouts"].sum().astype(str),
-        "noisy survival": g["noisy_survived"].sum() / g["noisy_rollouts"].sum(),
-        "mean survival (s)": g["noisy_mean_survival_s"].mean(),
-        "mean abs feedback": g["feedback_mean_abs"].mean(),
-        "feed-forward variation": g["feedforward_variation"].mean(),
-        "label spread across rollouts": g["label_spread_across_rollouts"].mean(),
-        "resampled": g["resamples"].apply(lambda r: int((r > 0).sum())),
-        **{c: g[c].mean() for c in costs},
-    }).reset_index()
-    total = {
-        "family": "all", "behaviours": len(per_clip),
-        "clean survival": per_clip["clean_survived"].mean(),
-        "noisy survived": f"{per_clip['noisy_survived'].sum()}/{per_clip['noisy_rollouts'].sum()}",
-        "noisy survival": per_clip["noisy_survived"].sum() / per_clip["noisy_rollouts"].sum(),
-        "mean survival (s)": per_clip["noisy_mean_survival_s"].mean(),
-        "mean abs feedback": per_clip["feedback_mean_abs"].mean(),
-        "feed-forward variation": per_clip["feedforward_variation"].mean(),
-        "label spread across rollouts": per_clip["label_spread_across_rollouts"].mean(),
-        "resampled": int((per_clip["resamples"] > 0).sum()),
-        **{c: per_clip[c].mean() for c in costs},
-    }
-    table = pd.concat([table, pd.DataFrame([total])], ignore_index=True)
+
+    def summary(clips: pd.DataFrame) -> dict:
+        return {
+            "behaviours": len(clips),
+            "clean survival": clips["clean_survived"].mean(),
+            "noisy survived": f"{clips['noisy_survived'].sum()}/{clips['noisy_rollouts'].sum()}",
+            "noisy survival": clips["noisy_survived"].sum() / clips["noisy_rollouts"].sum(),
+            "mean survival (s)": clips["noisy_mean_survival_s"].mean(),
+            "mean abs feedback": clips["feedback_mean_abs"].mean(),
+            "feed-forward variation": clips["feedforward_variation"].mean(),
+            "label spread across rollouts": clips["label_spread_across_rollouts"].mean(),
+            "leg/spine feed-forward at limit": clips["leg_spine_feedforward_at_limit"].mean(),
+            "resampled": int((clips["resamples"] > 0).sum()),
+            **{c: clips[c].mean() for c in costs},
+        }
+
+    table = pd.DataFrame([{"family": family, **summary(clips)}
+                          for family, clips in per_clip.groupby("family", sort=False)]
+                         + [{"family": "all", **summary(per_clip)}])
     d = params.data
     caption = (f"Expert quality, scale `{params.scale}`: 10-s rollouts from each behaviour's first frame, "
                f"1 clean and {d.quality_rollouts} with action noise σ = {d.noise} per behaviour "
                "(fallen: head below 1.2 m or a non-foot body on the floor). mean abs feedback is the mean "
                "|label − feed-forward|; feed-forward variation is its mean |change| from the first "
-               "frame; label spread is the std of the clean label across noisy rollouts at equal t. "
+               "frame; label spread is the std of the clean label across noisy rollouts at equal t; leg/spine "
+               "feed-forward at limit is the share of the reference's leg and spine activations clipped "
+               "to ±1 (a reference the servos cannot hold). "
                "Target: ≥ 95 % noisy survival overall, every family ≥ 80 %.")
     if costs:
         caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "

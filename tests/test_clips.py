@@ -71,9 +71,7 @@ def test_a_wide_stance_keeps_both_soles_flat_on_bent_knees(rig):
     h, statics, standing = rig
     feet = dict(standing.feet, r=replace(standing.feet["r"], y=standing.feet["r"].y - 0.09))
     centre = 0.5 * np.array([feet["l"].x + feet["r"].x, feet["l"].y + feet["r"].y])
-    q, err = statics.solve(standing.qpos, feet, centre, None, free_joints=C.SPINE_ROLL,
-                           roll_weight=C.STEPPING_ROLL_WEIGHT, preferences=C.STEPPING_PREFERENCES,
-                           bounds=C.STEPPING_BOUNDS)
+    q, err = C.solve_stepping_pose(statics, standing.qpos, feet, centre)
     assert err < 1e-5
     statics.kinematics(q)
     for side in "lr":

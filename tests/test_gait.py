@@ -203,8 +203,10 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     figures = tmp_path / "smoke" / "figures"
     table = (figures / "locomotion_quality.md").read_text()
     assert "| march " in table and "build_cpu_s" in table and "not shipped" in table
-    rows = (figures / "locomotion_quality_per_clip.csv").read_text().splitlines()
-    assert len(rows) == 1 + 2  # smoke: 1 training + 1 validation behaviour per family
+    per_clip = pd.read_csv(figures / "locomotion_quality_per_clip.csv")
+    assert len(per_clip) == 2  # smoke: 1 training + 1 validation behaviour per family
+    # A march's reference asks no leg or spine servo for more than it can exert.
+    assert (per_clip["leg_spine_feedforward_at_limit"] == 0.0).all()
     assert not (tmp_path / "smoke" / "data").exists()
 
 
