@@ -59,7 +59,7 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
                "|label − feed-forward|; feed-forward variation is its mean |change| from the first "
                "frame; label spread is the std of the clean label across noisy rollouts at equal t; leg/spine "
                "feed-forward at limit is the share of the reference's leg and spine activations clipped "
-               "to ±1 (a reference the servos cannot hold). "
+               "to ±1 (where a servo cannot exert the torque that the reference's inverse dynamics asks for). "
                "Target: ≥ 95 % noisy survival overall, every family ≥ 80 %.")
     if costs:
         caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "
