@@ -149,7 +149,10 @@ class Policy:
 _worker: dict = {}
 
 
-def _init_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
+def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
+    """Set this process up for `run_batch`: the humanoid, the standing gain cached in `clips_dir`, a
+    cache of tracked references and the policy (None: the expert). The pool's initializer; a caller
+    that runs batches in its own process calls it once."""
     from hmg.balance import Statics  # noqa: PLC0415
     from hmg.expert import build_standing  # noqa: PLC0415
     from hmg.humanoid import Humanoid  # noqa: PLC0415
@@ -161,7 +164,9 @@ def _init_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
                    policy=Policy(checkpoint, dropout) if checkpoint else None)
 
 
-def _tracked(clip: str, required: bool = True):
+def tracked_clip(clip: str, required: bool = True):
+    """This worker's tracked expert of `clip`, its reference loaded once (None if it has none and
+    it is not `required`)."""
     from hmg import clips as C  # noqa: PLC0415
     from hmg.collect import track  # noqa: PLC0415
     from hmg.expert import Reference  # noqa: PLC0415
@@ -185,7 +190,7 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
     h, policy = _worker["h"], _worker["policy"]
     if cfg.dropout:
         torch.manual_seed(cfg.seed * 7919 + batch_id)
-    tracked = [_tracked(e.clip, required=e.replay is None or policy is None) for e in episodes]
+    tracked = [tracked_clip(e.clip, required=e.replay is None or policy is None) for e in episodes]
     datas = [h.new_data() for _ in episodes]
     for e, t, d in zip(episodes, tracked, datas):
         if e.replay is None:
@@ -282,7 +287,7 @@ def evaluate(checkpoint: str | os.PathLike | None, clips: dict[str, int], clips_
     size = max(1, min(cfg.batch_size, -(-len(episodes) // max(1, cfg.workers))))
     jobs = [(episodes[i:i + size], cfg, b) for b, i in enumerate(range(0, len(episodes), size))]
     init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
-    with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=_init_worker, initargs=init) as pool:
+    with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=start_worker, initargs=init) as pool:
         batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc=desc, unit="batch",
                             disable=not progress))
     return [r for batch in batches for r in batch]

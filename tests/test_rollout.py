@@ -152,3 +152,14 @@ def test_replayed_prompt_reproduces_the_recorded_rollout(setup):
     assert records[0]["prompt"] == "replay"
     with pytest.raises(ValueError, match="fewer than the 500 prompt steps"):
         R.replay_prompt(info.path, info.snippets[0].name, 0, steps=500)
+
+
+def test_rollout_benchmark_runs_on_the_public_worker_api(setup):
+    """`hmg.bench` times batched motion completion through `start_worker` / `tracked_clip` / `run_batch`."""
+    from hmg.bench import bench_rollout
+
+    paths, out, clips = setup
+    result = bench_rollout(out / "s", paths.clips, clips, steps=40, batch=4)
+    assert result["batch"] == 4 and result["parameters"] == R.Policy(out / "s").model.n_params()
+    for key in ("batched_control_steps_per_s", "raw_mj_step_x6_per_s", "composer_one_episode_per_s"):
+        assert result[key] > 0, key
