@@ -274,7 +274,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     last = out / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
-        if not _same_run(ckpt["train_config"], asdict(cfg)):
+        if not _same_run(ckpt["train_config"], asdict(cfg), out):
             raise TrainingError(f"{last}: this directory holds a run with another configuration; "
                                 "choose another output directory or delete it")
         model.load_state_dict(ckpt["model"])
@@ -287,7 +287,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
             return ckpt["record"]
     elif world.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({"train": asdict(cfg), "model": model.describe(),
+        (out / "config.json").write_text(json.dumps({"train": _stored(cfg, out), "model": model.describe(),
                                                      "parameters": model.n_params(), "world_size": world.size,
                                                      "train_windows": len(train_set), "val_windows": len(val_set)},
                                                     indent=2))
@@ -301,7 +301,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
 
     def checkpoint(path: Path, done: bool = False, record: dict | None = None):
         if world.main:
-            save(path, {"train_config": asdict(cfg), "model_config": asdict(model.config), "head": model.head_kind,
+            save(path, {"train_config": _stored(cfg, out), "model_config": asdict(model.config), "head": model.head_kind,
                         "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
                         "best": list(best), "rng": {"torch": torch.get_rng_state()},
                         "data_position": {"step": step, "batches": "numpy default_rng([seed, step])"},
@@ -360,14 +360,24 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     return final
 
 
-def _same_run(stored: dict, current: dict) -> bool:
-    """The same configuration, with paths compared as the files they name (relative or absolute)."""
+def _stored(cfg: TrainConfig, out: Path) -> dict:
+    """The configuration as a run stores it: `init` relative to the run's directory, so that a runs
+    tree that moves (a copied checkout, another machine) still recognises its runs."""
+    config = asdict(cfg)
+    if cfg.init:
+        config["init"] = os.path.relpath(Path(cfg.init).resolve(), out.resolve())
+    return config
+
+
+def _same_run(stored: dict, current: dict, out: Path) -> bool:
+    """The same configuration, `init` compared as the file it names: a stored one relative to the
+    run's directory `out` (absolute in runs stored before that), the current one as given."""
     defaults = asdict(TrainConfig(regime="pretrain"))  # fields added since a run was stored: their defaults
 
-    def normal(config: dict) -> dict:
+    def normal(config: dict, base: Path) -> dict:
         init = config.get("init")
-        return {**defaults, **config, "init": str(Path(init).resolve()) if init else None}
-    return normal(stored) == normal(current)
+        return {**defaults, **config, "init": str((base / init).resolve()) if init else None}
+    return normal(stored, out) == normal(current, Path.cwd())
 
 
 def _write_record(out: Path, record: dict) -> None:

@@ -61,6 +61,14 @@ def test_three_regimes(tiny_runs, tmp_path):
     mtime = (out / "s" / "last.pt").stat().st_mtime_ns
     assert run(paths, "scratch", "--steps", "20", "--data", "small", "--fraction", "0.5", "--out", str(out / "s")) == 0
     assert (out / "s" / "last.pt").stat().st_mtime_ns == mtime
+    # A fine-tuned run names its pretraining run relative to itself: a moved runs tree keeps its runs.
+    assert config["train"]["init"] == os.path.join("..", "pre")
+    moved = tmp_path / "moved"
+    shutil.move(out, moved)
+    mtime = (moved / "hmg" / "last.pt").stat().st_mtime_ns
+    assert run(paths, "finetune", "--steps", "20", "--data", "small", "--init", str(moved / "pre"),
+               "--lr", "3e-4", "--freeze", "all-but-last-1", "--out", str(moved / "hmg")) == 0
+    assert (moved / "hmg" / "last.pt").stat().st_mtime_ns == mtime
 
 
 def test_killed_run_resumes_to_the_same_weights(tiny_runs, tmp_path):
