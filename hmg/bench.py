@@ -67,7 +67,7 @@ def bench_rollout(checkpoint, clips_dir, clips: dict[str, int], steps: int = 200
 
     cfg = R.RolloutConfig(episodes_per_clip=max(1, -(-batch // len(clips))), max_steps=steps, batch_size=batch,
                           start="clip_start", workers=1)
-    R.start_worker(str(clips_dir), str(checkpoint), False)
+    policy = R.start_worker(str(clips_dir), str(checkpoint), False)
     episodes = R.plan_episodes(clips, cfg)[:batch]
     R.run_batch((episodes[:2], cfg, 0))  # warm the reference cache
     t0 = time.perf_counter()
@@ -75,7 +75,7 @@ def bench_rollout(checkpoint, clips_dir, clips: dict[str, int], steps: int = 200
     batched = sum(r["length"] for r in records) / (time.perf_counter() - t0)
 
     tracked = R.tracked_clip(episodes[0].clip)
-    h, policy = tracked.expert.h, R.Policy(str(checkpoint), False)
+    h = tracked.expert.h
     data = h.new_data()
     n_raw, t0 = 0, time.perf_counter()
     while n_raw < 2000:

@@ -149,10 +149,10 @@ class Policy:
 _worker: dict = {}
 
 
-def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
+def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> Policy | None:
     """Set this process up for `run_batch`: the humanoid, the standing gain cached in `clips_dir`, a
-    cache of tracked references and the policy (None: the expert). The pool's initializer; a caller
-    that runs batches in its own process calls it once."""
+    cache of tracked references and the policy (None: the expert), which it returns. The pool's
+    initializer; a caller that runs batches in its own process calls it once."""
     from hmg.balance import Statics  # noqa: PLC0415
     from hmg.expert import build_standing  # noqa: PLC0415
     from hmg.humanoid import Humanoid  # noqa: PLC0415
@@ -162,6 +162,7 @@ def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> None:
     _worker.update(h=h, statics=Statics(h), standing=build_standing(h, cache_dir=clips_dir),
                    clips_dir=Path(clips_dir), tracked={},
                    policy=Policy(checkpoint, dropout) if checkpoint else None)
+    return _worker["policy"]
 
 
 def tracked_clip(clip: str, required: bool = True):
