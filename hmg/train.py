@@ -271,6 +271,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     optimizer = model.optimizer(cfg.lr, cfg.weight_decay, cfg.betas)
 
     step, best = 0, (math.inf, -1)
+    stored = _stored(cfg, out)
     last = out / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
@@ -287,7 +288,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
             return ckpt["record"]
     elif world.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({"train": _stored(cfg, out), "model": model.describe(),
+        (out / "config.json").write_text(json.dumps({"train": stored, "model": model.describe(),
                                                      "parameters": model.n_params(), "world_size": world.size,
                                                      "train_windows": len(train_set), "val_windows": len(val_set)},
                                                     indent=2))
@@ -301,7 +302,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
 
     def checkpoint(path: Path, done: bool = False, record: dict | None = None):
         if world.main:
-            save(path, {"train_config": _stored(cfg, out), "model_config": asdict(model.config), "head": model.head_kind,
+            save(path, {"train_config": stored, "model_config": asdict(model.config), "head": model.head_kind,
                         "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
                         "best": list(best), "rng": {"torch": torch.get_rng_state()},
                         "data_position": {"step": step, "batches": "numpy default_rng([seed, step])"},
