@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from hmg import clips as C
 from hmg.balance import Statics
 from hmg.config import FAMILIES, LOCOMOTION_FAMILIES, DataConfig, load_params
-from hmg.expert import (LEG_AND_SPINE_PARTS, Reference, Standing, TrackingExpert, build_standing, fallen,
+from hmg.expert import (Reference, Standing, TrackingExpert, build_standing, fallen,
                         feedforward, gain_schedule)
 from hmg.h5layout import DataError, write_clip_file, write_dataset_metrics
 from hmg.humanoid import Humanoid
@@ -179,7 +179,6 @@ def quality(h: Humanoid, tracked: Tracked, n_noisy: int, noise: float, seed: int
     noisy = [run_episode(h, tracked, 0, n, noise, _rng(seed, tracked.behaviour.name, 9, i), data, stop_on_error=False)
              for i in range(n_noisy)]
     ff = tracked.expert.ref.ctrl
-    leg_spine = np.array([any(part in name for part in LEG_AND_SPINE_PARTS) for name in h.actuator_names])
     feedback = np.concatenate([np.abs(ep["mean_actions"] - ff[np.minimum(np.arange(len(ep["mean_actions"])), len(ff) - 1)]).ravel()
                                for ep in noisy])
     common = min(len(ep["mean_actions"]) for ep in noisy)
@@ -191,7 +190,7 @@ def quality(h: Humanoid, tracked: Tracked, n_noisy: int, noise: float, seed: int
             "noisy_mean_survival_s": float(np.mean([ep["survived_steps"] for ep in noisy]) * CONTROL_TIMESTEP),
             "feedback_mean_abs": float(feedback.mean()),
             "feedforward_variation": float(np.abs(ff - ff[0]).mean()),
-            "leg_spine_feedforward_at_limit": float((np.abs(tracked.expert.ref.act[:, leg_spine]) >= 1.0).mean()),
+            "leg_spine_feedforward_at_limit": float((np.abs(tracked.expert.ref.act[:, h.leg_or_spine_actuators]) >= 1.0).mean()),
             "label_spread_across_rollouts": float(spread)}
 
 

@@ -34,7 +34,6 @@ from hmg.balance import STANCE_HALF_WIDTH, STANDING_PENETRATION, Footprint, Stat
 from hmg.humanoid import SUBSTEPS, Humanoid
 
 FALL_HEAD_HEIGHT = 1.2  # metres; standing head height is about 1.79 m
-LEG_AND_SPINE_PARTS = ("femur", "tibia", "foot", "toes", "lowerback", "upperback", "thorax")
 
 
 @dataclass(frozen=True)
@@ -100,15 +99,10 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     d = humanoid.new_data()
     A = np.zeros((2 * nv + na, 2 * nv + na))
     B = np.zeros((2 * nv + na, m.nu))
-    geoms = h.sole_geoms[floating] if floating else np.zeros(0, dtype=int)
-    saved = m.geom_contype[geoms].copy(), m.geom_conaffinity[geoms].copy()
-    try:
-        m.geom_contype[geoms], m.geom_conaffinity[geoms] = 0, 0
-        h.set_state(d, qpos, act=act)
-        d.ctrl[:] = act if ctrl is None else ctrl
-        mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
-    finally:
-        m.geom_contype[geoms], m.geom_conaffinity[geoms] = saved
+    fd_model = h.model_with_foot_lifted(floating) if floating else m
+    h.set_state(d, qpos, act=act, model=fd_model)
+    d.ctrl[:] = act if ctrl is None else ctrl
+    mujoco.mjd_transitionFD(fd_model, d, 1e-6, True, A, B, None, None)
     A6, B6 = np.eye(len(A)), np.zeros_like(B)
     for _ in range(SUBSTEPS):  # zero-order hold over one control step
         B6 = A @ B6 + B
@@ -122,9 +116,7 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
         mujoco.mj_jacBody(m, statics.d, jp, jr, h.body_names.index(f"{side}foot"))
     balance = (jac - sum(share * foot[side][0] for side, share in (load or {"l": 0.5, "r": 0.5}).items()))[:2]
     joint_w = np.zeros(nv)
-    for i, name in enumerate(h.joint_names):
-        heavy = any(part in name for part in LEG_AND_SPINE_PARTS)
-        joint_w[h.dof_idx[i]] = cfg.leg_spine_weight if heavy else cfg.other_joint_weight
+    joint_w[h.dof_idx] = np.where(h.leg_or_spine_joints, cfg.leg_spine_weight, cfg.other_joint_weight)
     Q = np.zeros_like(A)
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)
     if floating:  # the foot's world pose: the stance foot stands still
@@ -269,13 +261,6 @@ class TrackingExpert:
         if i >= len(knots) - 1:
             return len(knots) - 1, 0.0
         return i, (k - knots[i]) / (knots[i + 1] - knots[i])
-
-    def gain(self, k: float) -> np.ndarray:
-        """The feedback gain at frame k."""
-        if self._gains is None:
-            return self.K
-        i, w = self._knot(k)
-        return self._gains[i] if w == 0.0 else (1.0 - w) * self._gains[i] + w * self._gains[i + 1]
 
     def label(self, data: mujoco.MjData, k: int) -> np.ndarray:
         k = self.frame(k)

@@ -7,6 +7,7 @@ indices. `tests/test_humanoid.py` checks this fast path against dm_control's own
 """
 from __future__ import annotations
 
+import copy
 import functools
 
 import mujoco
@@ -22,6 +23,13 @@ SUBSTEPS = round(CONTROL_TIMESTEP / PHYSICS_TIMESTEP)  # 6
 _TOUCH_THRESHOLD = 1e-3  # dm_control legacy_base: touch observables are binarised at this value
 _TORQUE_THRESHOLD = 60.0  # dm_control cmu_humanoid: torque observables are tanh(2 v / 60)
 FOOT_BODIES = ("lfoot", "ltoes", "rfoot", "rtoes")
+# The heavy chain that balance depends on: its joints get their own LQR weight and its clipped
+# feed-forward is counted in the expert-quality table.
+LEG_AND_SPINE_PARTS = ("femur", "tibia", "foot", "toes", "lowerback", "upperback", "thorax")
+
+
+def is_leg_or_spine(name: str) -> bool:
+    return any(part in name for part in LEG_AND_SPINE_PARTS)
 
 
 class _StandTask(composer.Task):
@@ -71,6 +79,8 @@ class Humanoid:
         joints = physics.bind(walker.observable_joints)
         self.actuator_names = tuple(a.name for a in walker.actuators)
         self.joint_names = tuple(j.name for j in walker.observable_joints)
+        self.leg_or_spine_joints = np.array([is_leg_or_spine(n) for n in self.joint_names])
+        self.leg_or_spine_actuators = np.array([is_leg_or_spine(n) for n in self.actuator_names])
         self.qpos_idx = np.asarray(joints.qposadr, dtype=np.int64)
         self.dof_idx = np.asarray(joints.dofadr, dtype=np.int64)
         self.joint_range = np.asarray(joints.range, dtype=np.float64)  # (56, 2)
@@ -100,6 +110,17 @@ class Humanoid:
         self.sole_geoms = {s: np.array([g for g in self._geoms_below((f"{s}foot",)) if m.geom_contype[g]])
                            for s in "lr"}
         self.floor_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] == 0])
+        self._lifted_models: dict[str, mujoco.MjModel] = {}
+
+    def model_with_foot_lifted(self, side: str) -> mujoco.MjModel:
+        """A copy of the model in which the `side` ('l' or 'r') foot's sole cannot touch the floor
+        (the expert linearises a foot about to lift this way); made once, `model` stays untouched."""
+        if side not in self._lifted_models:
+            m = copy.copy(self.model)
+            m.geom_contype[self.sole_geoms[side]] = 0
+            m.geom_conaffinity[self.sole_geoms[side]] = 0
+            self._lifted_models[side] = m
+        return self._lifted_models[side]
 
     def _geoms_below(self, body_names) -> np.ndarray:
         m = self.model
@@ -124,12 +145,13 @@ class Humanoid:
     def new_data(self) -> mujoco.MjData:
         return mujoco.MjData(self.model)
 
-    def set_state(self, data: mujoco.MjData, qpos, qvel=None, act=None) -> None:
+    def set_state(self, data: mujoco.MjData, qpos, qvel=None, act=None, model: mujoco.MjModel | None = None) -> None:
+        """The state, and its derived quantities computed on `model` (default: the humanoid's)."""
         data.qpos[:] = qpos
         data.qvel[:] = 0.0 if qvel is None else qvel
         data.act[:] = 0.0 if act is None else act
         data.time = 0.0
-        mujoco.mj_forward(self.model, data)
+        mujoco.mj_forward(self.model if model is None else model, data)
 
     def step(self, data: mujoco.MjData, ctrl: np.ndarray) -> None:
         """One control step (6 physics steps) with ctrl held, in dm_control's stepping convention."""

@@ -1,4 +1,5 @@
 """Footstep plans and the stepping expert: what the plan promises, and how far the expert gets."""
+import mujoco
 import numpy as np
 import pandas as pd
 import pytest
@@ -189,8 +190,19 @@ def test_stepping_reference_keeps_its_gains_through_a_file(march, tmp_path):
     again.expert.reset(d2, 40)
     for k in (40, 100, 101, 250):  # knots and frames between them
         np.testing.assert_array_equal(tracked.expert.label(d1, k), again.expert.label(d2, k))
-    a, b = ref.knots[3], ref.knots[4]
-    np.testing.assert_allclose(tracked.expert.gain((a + b) / 2), 0.5 * (ref.gains[3] + ref.gains[4]), atol=1e-6)
+    # Between two knots the feedback is the linear interpolation of their gains.
+    i = len(ref.knots) // 2  # mid-clip: the reference moves there
+    a, b = ref.knots[i], ref.knots[i + 1]
+    k = (a + b) // 2
+    w = (k - a) / (b - a)
+    tracked.expert.reset(d1, k - 10)  # a state off frame k's reference
+    nv = h.model.nv
+    error = np.zeros(2 * nv + h.model.na)
+    mujoco.mj_differentiatePos(h.model, error[:nv], 1.0, ref.qpos[k], d1.qpos)
+    error[nv:2 * nv], error[2 * nv:] = d1.qvel - ref.qvel[k], d1.act - ref.act[k]
+    gain = (1.0 - w) * ref.gains[i].astype(np.float64) + w * ref.gains[i + 1].astype(np.float64)
+    assert 0.0 < w < 1.0 and np.abs(gain @ error).max() > 1e-3
+    np.testing.assert_allclose(tracked.expert.label(d1, k), np.clip(ref.ctrl[k] - gain @ error, -1.0, 1.0), atol=1e-9)
 
 
 def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path, capsys):

@@ -70,3 +70,31 @@ def test_fall_detection(humanoid):
     qpos[2] = 0.0  # at identity orientation the walker lies on its back; sink it onto the floor
     humanoid.set_state(d, qpos)
     assert humanoid.non_foot_ground_contact(d)
+
+
+def test_leg_and_spine_masks_pick_the_heavy_chain(humanoid):
+    heavy = {n for n, leg in zip(humanoid.joint_names, humanoid.leg_or_spine_joints) if leg}
+    assert {"lfemurrx", "rtibiarx", "ltoesrx", "lowerbackrz", "thoraxry"} <= heavy
+    assert not heavy & {"headrx", "lhumerusrz", "rwristry", "lowerneckrx"}
+    assert humanoid.leg_or_spine_actuators.sum() == len(heavy)
+
+
+def test_model_with_a_foot_lifted_leaves_the_model_untouched(humanoid):
+    """Standing on the floor, the lifted foot's sole has no contact in the copy and all of them
+    in the humanoid's own model, which the copy does not change."""
+    from hmg.balance import Statics
+    from hmg.expert import standing_equilibrium
+
+    qpos, _, _ = standing_equilibrium(humanoid, Statics(humanoid))
+
+    def sole_contacts(model, side):
+        d = mujoco.MjData(model)
+        humanoid.set_state(d, qpos, model=model)
+        return sum(int(c.geom1 in humanoid.sole_geoms[side] or c.geom2 in humanoid.sole_geoms[side])
+                   for c in d.contact[:d.ncon])
+
+    lifted = humanoid.model_with_foot_lifted("l")
+    assert lifted is humanoid.model_with_foot_lifted("l")  # made once
+    assert sole_contacts(lifted, "l") == 0 and sole_contacts(lifted, "r") > 0
+    assert sole_contacts(humanoid.model, "l") > 0
+    assert humanoid.model.geom_contype[humanoid.sole_geoms["l"]].all()
