@@ -271,20 +271,26 @@ def fingerprint(cfg: DataConfig) -> str:
     return h.hexdigest()[:16]
 
 
-def _start_or_resume(cfg: DataConfig, paths: RunPaths) -> None:
-    """Resume a collection of the same fingerprint; discard outputs made with other settings or code,
-    and what was trained or evaluated on them (a finished training run is otherwise reused as is)."""
+def _stamp(paths: RunPaths, key: str, also: tuple[Path, ...] = ()) -> None:
+    """Record the data's fingerprint. If it differs from the recorded one, first discard `also` and
+    what was trained or evaluated on the old data (a finished training run is otherwise reused as is)."""
     stamp = paths.root / "DATA_FINGERPRINT"
-    key = fingerprint(cfg)
     if stamp.exists() and stamp.read_text().strip() != key:
         stale = paths.made_from_data()
-        log.warning("%s: parameters or code changed since the last collection; rebuilding the data and "
-                    "discarding what was made from it (%s)", paths.root, ", ".join(d.name for d in stale))
-        for d in (paths.clips, paths.data, *stale):
+        log.warning("%s: parameters, code or linked files changed since the data was made; discarding "
+                    "the old data and what was made from it (%s)", paths.root,
+                    ", ".join(d.name for d in (*also, *stale)))
+        for d in (*also, *stale):
             shutil.rmtree(d, ignore_errors=True)
+    paths.root.mkdir(parents=True, exist_ok=True)
+    _write_if_changed(stamp, key)
+
+
+def _start_or_resume(cfg: DataConfig, paths: RunPaths) -> None:
+    """Resume a collection of the same fingerprint; rebuild one made with other settings or code."""
+    _stamp(paths, fingerprint(cfg), also=(paths.clips, paths.data))
     for d in (paths.clips, *(paths.dataset(s) for s in SETS)):
         d.mkdir(parents=True, exist_ok=True)
-    _write_if_changed(stamp, key)
 
 
 def _write_if_changed(path: Path, text: str) -> None:
@@ -320,21 +326,21 @@ def merge_mocap(clips_dir: Path, names: list[str]) -> Path:
 
 
 def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths) -> None:
-    """Paper scale: point runs/<scale>/data/{small,large} at the real MoCapAct rollout directories."""
+    """Paper scale: point runs/<scale>/data/{small,large} at the real MoCapAct rollout directories.
+    The data's fingerprint is the clip files' names and sizes: linking other files discards what was
+    trained or evaluated on the previous ones."""
     from hmg.data import clip_files  # noqa: PLC0415
 
+    sources = {s: Path(mocapact_dir).expanduser().resolve() / s for s in SETS}
+    listing = [(s, p.name, p.stat().st_size) for s in SETS for p in clip_files(sources[s])]  # clear error if none
+    _stamp(paths, hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:16])
     paths.data.mkdir(parents=True, exist_ok=True)
-    sources = []
-    for s in SETS:
-        source = Path(mocapact_dir).expanduser().resolve() / s
-        clip_files(source)  # a clear error if it is missing or holds no clip file
+    for s, source in sources.items():
         link = paths.dataset(s)
         if link.is_symlink() or link.exists():
             link.unlink()
         link.symlink_to(source, target_is_directory=True)
-        sources.append(str(source))
         print(f"{link} -> {source}")
-    _write_if_changed(paths.root / "DATA_FINGERPRINT", hashlib.sha1(" ".join(sources).encode()).hexdigest()[:16])
 
 
 def main(argv: list[str] | None = None) -> int:

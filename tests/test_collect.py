@@ -111,3 +111,23 @@ def test_paper_scale_needs_the_real_data(tmp_path):
     out = subprocess.run([sys.executable, "-m", "hmg.collect", "paper", "--runs", str(tmp_path),
                           "--mocapact-dir", str(tmp_path / "nowhere")], capture_output=True, text=True)
     assert out.returncode != 0 and "nowhere" in out.stderr
+
+
+def test_linking_other_mocapact_files_discards_what_was_made_from_the_old_ones(tmp_path):
+    from h5_fixtures import write_dataset
+
+    for name in ("one", "moved", "other"):
+        for s in collect.SETS:
+            write_dataset(tmp_path / name / s, "mocapact", seed=0 if name != "other" else 1)
+    # The same files elsewhere: equal names and sizes. Other files: one clip fewer.
+    (tmp_path / "other" / "large" / "SYN_walk_001.hdf5").unlink()
+    paths = RunPaths.for_scale("paper", tmp_path / "runs")
+    collect.link_mocapact(tmp_path / "one", paths)
+    assert (paths.dataset("small") / "SYN_wave_003.hdf5").exists()
+    trained = paths.models / "gpt-large-s0" / "last.pt"
+    trained.parent.mkdir(parents=True)
+    trained.write_bytes(b"weights")
+    collect.link_mocapact(tmp_path / "moved", paths)
+    assert trained.exists() and paths.dataset("large").resolve() == (tmp_path / "moved" / "large").resolve()
+    collect.link_mocapact(tmp_path / "other", paths)
+    assert not trained.exists() and paths.dataset("large").resolve() == (tmp_path / "other" / "large").resolve()
