@@ -47,7 +47,9 @@ NB_DIR    := $(RUNS)/notebooks
 NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_metrics 07_qualitative
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200
 NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
-$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(wildcard hmg/*.py) | $(ENV)
+# The notebooks run on every module but the benchmarks and the recipe sweep.
+NB_SRC    := $(filter-out hmg/bench%.py hmg/calibrate.py,$(wildcard hmg/*.py))
+$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
 	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@
 $(NB_DIR)/01_data.ipynb: $(RUNS)/data/.done

@@ -62,3 +62,14 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(str(NOTEBOOKS[0]), str(tmp_path / "bad.ipynb"), kernel_name="python3",
                                    progress_bar=False, parameters={"scale": "nonsense", "runs": str(runs)})
+
+
+def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
+    """The notebook rule's prerequisites in Make's database: the study's modules, not the benchmarks."""
+    import subprocess
+
+    db = subprocess.run(["make", "-p", "-n", "-C", str(ROOT), "help"], capture_output=True, text=True).stdout
+    rule = next(line for line in db.splitlines() if line.startswith("runs/default/notebooks/%.ipynb:"))
+    needs = set(rule.split("|")[0].split(":", 1)[1].split())
+    assert {"notebooks/%.ipynb", "params/default.yaml", "hmg/study.py", "hmg/rollout.py", "hmg/collect.py"} <= needs
+    assert not needs & {"hmg/bench.py", "hmg/bench_train.py", "hmg/bench_data.py", "hmg/calibrate.py"}
