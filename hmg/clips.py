@@ -44,6 +44,7 @@ STEPPING_BOUNDS = {"lfootrz": (-np.inf, 0.1, 3.0), "rfootrz": (-0.1, np.inf, 3.0
 STEPPING_PREFERENCES = {"ltibiarx": (0.3, 0.03), "rtibiarx": (0.3, 0.03)}  # knees a little bent
 TIMING = gait.Timing()
 NECK = ("lowerneck", "upperneck", "head")
+GESTURES = ("wave", "arm_swing", "arms_raise", "reach", "head")  # arms and head only: the legs step
 
 
 class InfeasibleBehaviour(RuntimeError):
@@ -157,7 +158,7 @@ def _footsteps(family: str, rng: np.random.Generator, amp: float) -> tuple:
     """Two quasi-static steps (see `gait`): offsets of the swing foot from its standing footprint."""
     U, first = rng.uniform, str(rng.choice(["l", "r"]))
     other = "r" if first == "l" else "l"
-    if family == "march":       # each foot lifts and lands where it stood
+    if family in ("march", "march_gesture"):  # each foot lifts and lands where it stood
         return ((first, 0.0, 0.0, 0.0), (other, 0.0, 0.0, 0.0))
     if family == "side_step":   # one foot steps out and back
         dy = amp * U(0.05, 0.10) * (1.0 if first == "l" else -1.0)
@@ -182,7 +183,9 @@ def sample_behaviour(family: str, index: int, seed: int, duration: float, scale:
     if family in LOCOMOTION_FAMILIES:
         steps = _footsteps(family, rng, scale)
         seconds = np.ceil(TIMING.seconds(steps) / CONTROL_TIMESTEP) * CONTROL_TIMESTEP
-        return Behaviour(name, family, seed, float(np.round(seconds, 2)), scale=scale, steps=steps)
+        # A march with an upper-body gesture at the amplitude a combo's parts have.
+        gesture = _family_channels(str(rng.choice(GESTURES)), rng, 0.6 * scale) if family == "march_gesture" else {}
+        return Behaviour(name, family, seed, float(np.round(seconds, 2)), scale=scale, steps=steps, **gesture)
     if family == "combo":
         parts = rng.choice([f for f in IN_PLACE_FAMILIES if f not in ("stand", "combo")],
                            size=int(rng.integers(2, 4)), replace=False)

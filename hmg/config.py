@@ -15,7 +15,7 @@ IN_PLACE_FAMILIES = ("stand", "wave", "arm_swing", "arms_raise", "reach", "head"
                      "fwd_bend", "squat", "weight_shift", "sway", "combo")
 # Stepping (hmg.gait): built and measured (`make locomotion`); a dataset ships a family only where its
 # expert keeps >= 80 % of noisy rollouts up (params/<scale>.yaml lists them).
-LOCOMOTION_FAMILIES = ("march", "side_step", "turn", "walk")
+LOCOMOTION_FAMILIES = ("march", "side_step", "turn", "walk", "march_gesture")
 FAMILIES = IN_PLACE_FAMILIES + LOCOMOTION_FAMILIES
 
 

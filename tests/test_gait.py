@@ -10,7 +10,7 @@ from hmg.balance import Footprint, Statics
 from hmg.collect import track
 from hmg.config import LOCOMOTION_FAMILIES, load_params
 from hmg.expert import Reference, build_standing, fallen
-from hmg.humanoid import Humanoid
+from hmg.humanoid import Humanoid, is_leg_or_spine
 from hmg.layout import CONTROL_TIMESTEP
 from hmg.paths import FIGURES
 
@@ -68,8 +68,14 @@ def test_locomotion_behaviours_are_deterministic_and_last_their_plan():
         b = C.sample_behaviour(family, 2, seed=3, duration=7.0)
         assert b == C.sample_behaviour(family, 2, seed=3, duration=7.0)
         assert C.Behaviour.from_json(b.to_json()) == b
-        assert len(b.steps) == 2 and not b.channels
+        assert len(b.steps) == 2 and bool(b.channels) == (family == "march_gesture")
         assert b.duration == pytest.approx(TIMING.seconds(b.steps), abs=CONTROL_TIMESTEP)
+    # A march with a gesture: the march's footholds, and channels on arms or head, never on the legs or spine.
+    for i in range(10):
+        b = C.sample_behaviour("march_gesture", i, seed=0, duration=7.0)
+        assert [s[1:] for s in b.steps] == [(0.0, 0.0, 0.0)] * 2 and {s[0] for s in b.steps} == {"l", "r"}
+        assert b.channels and not any(is_leg_or_spine(c.joint) for c in b.channels)
+        assert all(0.0 < abs(c.amp) + abs(c.bias) for c in b.channels)
     walk = C.sample_behaviour("walk", 0, 0, 8.0)
     assert 0.10 <= walk.steps[0][1] <= 0.15 and walk.steps[1][1] == walk.steps[0][1]
     assert C.shrink(walk).steps[0][1] == pytest.approx(0.7 * walk.steps[0][1])
