@@ -69,9 +69,11 @@ qualitative: $(NB_DIR)/07_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
 # The stepping expert on every locomotion family, measured without writing a dataset
-# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships).
+# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships),
+# and the force-aware variant beside it (figures/locomotion_quality_force_aware.*).
 locomotion: $(ENV)
 	$(PY) -m hmg.collect $(SCALE) --candidates
+	$(PY) -m hmg.collect $(SCALE) --candidates --expert force_aware
 
 # The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
 calibrate: $(RUNS)/data/.done

@@ -33,8 +33,8 @@ from tqdm.auto import tqdm
 from hmg import clips as C
 from hmg.balance import Statics
 from hmg.config import FAMILIES, LOCOMOTION_FAMILIES, DataConfig, load_params
-from hmg.expert import (Reference, Standing, TrackingExpert, build_standing, fallen,
-                        feedforward, gain_schedule)
+from hmg.expert import (STEPPING_EXPERTS, Reference, Standing, SteppingConfig, TrackingExpert,
+                        build_standing, fallen, feedforward, gain_schedule)
 from hmg.h5layout import DataError, write_clip_file, write_dataset_metrics
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP, EMBEDDED_OBSERVABLES
@@ -98,13 +98,13 @@ def run_episode(h: Humanoid, tracked: Tracked, start: int, n_steps: int, noise: 
 
 
 def track(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Behaviour,
-          reference: Reference | None = None) -> Tracked:
+          reference: Reference | None = None, stepping: SteppingConfig = STEPPING_EXPERTS["shipped"]) -> Tracked:
     if reference is None:
         poses = C.solve_poses(h, statics, standing, behaviour)
         plan = C.step_plan(standing, behaviour)
         reference = feedforward(h, statics, poses, CONTROL_TIMESTEP, stepping=plan is not None)
         if plan is not None:  # stepping: gains along the reference instead of the standing one
-            reference = gain_schedule(h, statics, reference, plan.left_load, GAIN_EVERY)
+            reference = gain_schedule(h, statics, reference, plan.left_load, GAIN_EVERY, stepping=stepping)
     joints, bodies = [], []
     for q in reference.qpos:
         statics.kinematics(q)
@@ -240,24 +240,25 @@ def _clip_job(job: tuple[C.Behaviour, DataConfig, RunPaths]) -> dict:
     return row
 
 
-def _candidate_job(job: tuple[C.Behaviour, DataConfig]) -> dict:
-    behaviour, cfg = job
+def _candidate_job(job: tuple[C.Behaviour, DataConfig, SteppingConfig]) -> dict:
+    behaviour, cfg, stepping = job
     h, statics, standing = _worker["h"], _worker["statics"], _worker["standing"]
     start = time.process_time()
-    tracked = track(h, statics, standing, behaviour)
+    tracked = track(h, statics, standing, behaviour, stepping=stepping)
     built = time.process_time()
     row = quality(h, tracked, cfg.quality_rollouts, cfg.noise, cfg.seed)
     return {**row, "build_cpu_s": built - start,
             "rollout_cpu_s_per_10s": (time.process_time() - built) / (1 + cfg.quality_rollouts)}
 
 
-def measure_candidates(cfg: DataConfig, families: tuple[str, ...], paths: RunPaths,
+def measure_candidates(cfg: DataConfig, families: tuple[str, ...], paths: RunPaths, expert: str = "shipped",
                        progress: bool = True) -> list[dict]:
     """Expert quality of families that a dataset does not (yet) ship: each behaviour's expert built
-    as collection would (without resampling) and measured as in the expert-quality table, with its
-    CPU cost. Nothing is written to the datasets."""
+    as collection would (without resampling; stepping with `STEPPING_EXPERTS[expert]`) and measured
+    as in the expert-quality table, with its CPU cost. Nothing is written to the datasets."""
     per_family = cfg.train_per_family + cfg.val_per_family
-    jobs = [(C.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg) for f in families for i in range(per_family)]
+    jobs = [(C.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg, STEPPING_EXPERTS[expert])
+            for f in families for i in range(per_family)]
     with _pool(cfg.workers, paths.clips) as pool:
         return list(tqdm(pool.imap(_candidate_job, jobs), total=len(jobs), desc="candidates", disable=not progress))
 
@@ -353,6 +354,9 @@ def main(argv: list[str] | None = None) -> int:
                         "into the locomotion-quality table; no dataset is written")
     p.add_argument("--rollouts", type=int, default=8,
                    help="with --candidates: noisy rollouts per behaviour (default 8)")
+    p.add_argument("--expert", choices=tuple(STEPPING_EXPERTS), default="shipped",
+                   help="with --candidates: the stepping expert to measure (default: the shipped one; "
+                        "another one writes locomotion_quality_<expert>)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     params = load_params(args.scale)
@@ -377,8 +381,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.rollouts < 1:
             p.error(f"--rollouts: expected at least 1, got {args.rollouts}")
         params = replace(params, data=replace(params.data, quality_rollouts=args.rollouts))
-        rows = measure_candidates(params.data, families, paths)
-        print(expert_quality_table(rows, paths.figures, params, name="locomotion_quality").to_string())
+        rows = measure_candidates(params.data, families, paths, args.expert)
+        name = "locomotion_quality" + ("" if args.expert == "shipped" else f"_{args.expert}")
+        print(expert_quality_table(rows, paths.figures, params, name=name, expert=args.expert).to_string())
         return 0
     rows = collect(params.data, paths)
     expert_quality_table(rows, paths.figures, params)

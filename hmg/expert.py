@@ -16,7 +16,10 @@ reference carries its own gains (`gain_schedule`), one discounted LQR every 0.18
 reference's pose, its balance cost taken about the feet in proportion to their planned load, and a
 foot that carries under 15 % linearised as if lifted (its unilateral contacts cannot pull, as a
 linearised contact would) and its world pose held by the cost. `TrackingExpert.label(data, k)`
-interpolates between them; in-place behaviours keep the one standing gain.
+interpolates between them; in-place behaviours keep the one standing gain. A second stepping
+expert, `STEPPING_EXPERTS["force_aware"]` (the swing foot held relative to the stance foot, each
+foot's floor load penalised as the feasibility study recommends), is measured beside the shipped one
+by `make locomotion` and not shipped: it keeps more side steps up and fewer marches.
 """
 from __future__ import annotations
 
@@ -59,6 +62,20 @@ class SteppingConfig:
     # as a counterweight and the foot lands 5-11 cm off its foothold (clean march, then a fall).
     swing_foot_weight: float = 1000.0
     swing_foot_rotation_weight: float = 30.0
+    # The lifted foot's pose relative to the stance foot instead of in the world: the whole body
+    # displaced is then not corrected by the swing foot alone (clean side steps started 1-2 cm off
+    # sideways fell, marches did not; relative, neither falls).
+    swing_foot_relative: bool = False
+    # Weight on each foot's floor load (normal force and its moments about the foot) after the
+    # control step, deviating from the reference's: a linearised contact can pull, the floor cannot,
+    # and in a wide double support the LQR otherwise lifts the foot that has just landed.
+    contact_force_weight: float = 0.0
+
+
+# The shipped stepping expert, and the variant that `make locomotion` measures beside it
+# (figures/locomotion_quality_force_aware.md).
+STEPPING_EXPERTS = {"shipped": SteppingConfig(),
+                    "force_aware": SteppingConfig(swing_foot_relative=True, contact_force_weight=1e-6)}
 
 
 @dataclass
@@ -90,10 +107,11 @@ def standing_equilibrium(humanoid: Humanoid, statics: Statics) -> tuple[np.ndarr
 def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
               load: dict[str, float] | None = None, ctrl: np.ndarray | None = None,
               floating: str | None = None, stepping: SteppingConfig = SteppingConfig(),
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              ) -> tuple[np.ndarray, ...]:
     """The 0.03 s map (A, B) about the state (qpos, rest, activation `act`) under `ctrl` (= act),
-    and the LQR state cost Q. With `floating` ('l' or 'r') that foot's floor contacts are left out
-    of the linearisation; `load` weights the feet that the centre of mass is balanced over."""
+    and the LQR costs: state Q, action R and cross term N. With `floating` ('l' or 'r') that foot's
+    floor contacts are left out of the linearisation; `load` weights the feet that the centre of
+    mass is balanced over."""
     m, h = humanoid.model, humanoid
     nv, na = m.nv, m.na
     d = humanoid.new_data()
@@ -119,23 +137,74 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     joint_w[h.dof_idx] = np.where(h.leg_or_spine_joints, cfg.leg_spine_weight, cfg.other_joint_weight)
     Q = np.zeros_like(A)
     Q[:nv, :nv] = cfg.com_weight * balance.T @ balance + np.diag(joint_w)
-    if floating:  # the foot's world pose: the stance foot stands still
+    if floating:  # the foot's pose in the world (the stance foot stands still) or relative to it
         jp, jr = foot[floating]
+        if stepping.swing_foot_relative:
+            stance = foot["r" if floating == "l" else "l"]
+            jp, jr = jp - stance[0], jr - stance[1]
         Q[:nv, :nv] += (stepping.swing_foot_weight * jp.T @ jp
                         + stepping.swing_foot_rotation_weight * jr.T @ jr)
     Q[nv:2 * nv, nv:2 * nv] = cfg.velocity_weight * np.eye(nv)
     Q[2 * nv:, 2 * nv:] = cfg.activation_weight * np.eye(na)
-    return A6, B6, Q
+    R, N = np.eye(m.nu), np.zeros((len(A), m.nu))
+    if stepping.contact_force_weight and load is not None:
+        # The loads after the step, F (A6 dx + B6 du): a cost on the state, the action and both.
+        F = foot_load_jacobian(h, fd_model, qpos, act)
+        Fa, Fb, w = F @ A6, F @ B6, stepping.contact_force_weight
+        Q += w * Fa.T @ Fa
+        R += w * Fb.T @ Fb
+        N = w * Fa.T @ Fb
+    return A6, B6, Q, R, N
+
+
+def foot_loads(humanoid: Humanoid, model: mujoco.MjModel, data: mujoco.MjData, centre: np.ndarray) -> np.ndarray:
+    """Per foot (left, right): the floor's normal force on its soles and that force's moments about
+    `centre` (2, 2) in x and y, divided by 5 cm so that all six numbers are newtons."""
+    out, force = np.zeros(6), np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        for side, j in (("l", 0), ("r", 3)):
+            if c.geom1 in humanoid.sole_geoms[side] or c.geom2 in humanoid.sole_geoms[side]:
+                mujoco.mj_contactForce(model, data, i, force)
+                out[j] += force[0]
+                out[j + 1:j + 3] += force[0] * (c.pos[:2] - centre[j // 3]) / 0.05
+    return out
+
+
+def foot_load_jacobian(humanoid: Humanoid, model: mujoco.MjModel, qpos, act, eps: float = 1e-6) -> np.ndarray:
+    """d foot_loads / d(dq, qvel, act) at (qpos, rest, act) by forward differences, (6, 2 nv + na),
+    moments about the feet's body origins. ctrl does not enter: a servo's force follows its
+    filtered activation."""
+    nv, na = model.nv, model.na
+    d = mujoco.MjData(model)
+    humanoid.set_state(d, qpos, act=act, model=model)
+    centre = np.array([d.xpos[humanoid.body_names.index(f"{s}foot"), :2] for s in "lr"])
+
+    def loads(dx: np.ndarray) -> np.ndarray:
+        d.qpos[:] = qpos
+        mujoco.mj_integratePos(model, d.qpos, dx[:nv], 1.0)
+        d.qvel[:] = dx[nv:2 * nv]
+        d.act[:] = act + dx[2 * nv:]
+        mujoco.mj_forward(model, d)
+        return foot_loads(humanoid, model, d, centre)
+
+    base, step = loads(np.zeros(2 * nv + na)), np.zeros(2 * nv + na)
+    F = np.empty((6, len(step)))
+    for i in range(len(step)):
+        step[i] = eps
+        F[:, i] = (loads(step) - base) / eps
+        step[i] = 0.0
+    return F
 
 
 def lqr_gain(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig, **kwargs) -> np.ndarray:
     """The discounted infinite-horizon LQR gain about one state (see `linearise`)."""
-    A, B, Q = linearise(humanoid, statics, qpos, act, cfg, **kwargs)
-    R, g = np.eye(B.shape[1]), cfg.discount
-    P = solve_discrete_are(np.sqrt(g) * A, np.sqrt(g) * B, Q, R)
-    K = np.linalg.solve(R + g * B.T @ P @ B, g * B.T @ P @ A)
+    A, B, Q, R, N = linearise(humanoid, statics, qpos, act, cfg, **kwargs)
+    g = cfg.discount
+    P = solve_discrete_are(np.sqrt(g) * A, np.sqrt(g) * B, Q, R, s=N if N.any() else None)
+    K = np.linalg.solve(R + g * B.T @ P @ B, g * B.T @ P @ A + N.T)
     # Near a singular pencil the solver can return a wrong P without failing: check it.
-    residual = Q + g * A.T @ P @ A - g * A.T @ P @ B @ K - P
+    residual = Q + g * A.T @ P @ A - (g * A.T @ P @ B + N) @ K - P
     if not np.abs(residual).max() < 1e-6 * max(1.0, np.abs(P).max()):
         raise np.linalg.LinAlgError("the discrete Riccati solution does not satisfy its equation")
     if np.abs(K).max() > cfg.max_gain:

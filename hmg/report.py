@@ -28,7 +28,7 @@ def save_table(df: pd.DataFrame, directory: str | os.PathLike, name: str, captio
 
 
 def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
-                         name: str = "expert_quality") -> pd.DataFrame:
+                         name: str = "expert_quality", expert: str = "shipped") -> pd.DataFrame:
     """Per family: clean and σ-noisy 10-s survival, mean survival, and the feedback share of the label
     (plus the expert's CPU cost where the rows carry it, as the candidates' rows do)."""
     per_clip = pd.DataFrame(rows)
@@ -64,6 +64,8 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
     if costs:
         caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "
                     "to build one behaviour's expert and per 10-s rollout (targets ≤ 60 s and ≤ 0.5 s).")
+    if expert != "shipped":
+        caption += f" Stepping expert `{expert}` (hmg.expert.STEPPING_EXPERTS), not the shipped one."
     save_table(table, directory, name, caption)
     save_table(per_clip, directory, f"{name}_per_clip", f"Expert quality per behaviour, scale `{params.scale}`"
                + (" (candidates, not shipped)." if costs else "."))

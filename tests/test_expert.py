@@ -1,9 +1,12 @@
 """The standing equilibrium and the closed-loop expert: it balances because of its feedback."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from hmg.balance import Statics
-from hmg.expert import Reference, TrackingExpert, build_standing, fallen
+from hmg.expert import (STEPPING_EXPERTS, LQRConfig, Reference, SteppingConfig, TrackingExpert, build_standing,
+                        fallen, foot_load_jacobian, foot_loads, linearise, lqr_gain)
 from hmg.humanoid import Humanoid
 
 
@@ -56,3 +59,52 @@ def test_feedback_keeps_it_standing_under_noise_where_feedforward_falls(rig):
     assert run(h, expert, steps, 0.1, 0, feedback=False) < steps
     # Same seed, same rollout.
     assert run(h, expert, 60, 0.1, 5) == run(h, expert, 60, 0.1, 5)
+
+
+def test_foot_loads_carry_the_weight_and_their_jacobian_predicts_a_sinking_body(rig):
+    h, _, standing = rig
+    d = h.new_data()
+    h.set_state(d, standing.qpos, act=standing.ctrl)
+    centre = np.array([d.xpos[h.body_names.index(f"{s}foot"), :2] for s in "lr"])
+    loads = foot_loads(h, h.model, d, centre)
+    weight = h.model.body_subtreemass[h.root_body] * 9.81
+    assert loads[0] + loads[3] == pytest.approx(weight, rel=0.05)
+    assert loads[0] == pytest.approx(loads[3], rel=0.2)
+    F = foot_load_jacobian(h, h.model, standing.qpos, standing.ctrl)
+    assert F.shape == (6, 2 * h.model.nv + h.model.na)
+    # The whole body 0.1 mm lower: both feet press harder, by what the Jacobian's root-z column says.
+    sunk = standing.qpos.copy()
+    sunk[2] -= 1e-4
+    h.set_state(d, sunk, act=standing.ctrl)
+    change = foot_loads(h, h.model, d, centre) - loads
+    assert change[0] > 5.0 and change[3] > 5.0
+    np.testing.assert_allclose(change, -1e-4 * F[:, 2], rtol=0.05, atol=0.05)
+
+
+def test_relative_swing_foot_cost_leaves_a_rigidly_displaced_body_alone(rig):
+    h, statics, standing = rig
+    shift = np.zeros(2 * h.model.nv + h.model.na)
+    shift[1] = 0.01  # the whole body 1 cm sideways
+    cost = {}
+    for relative in (False, True):
+        stepping = SteppingConfig(swing_foot_relative=relative)
+        _, _, Q, _, _ = linearise(h, statics, standing.qpos, standing.ctrl, LQRConfig(),
+                                  load={"l": 1.0, "r": 0.0}, floating="r", stepping=stepping)
+        cost[relative] = shift @ Q @ shift
+    assert cost[False] == pytest.approx(SteppingConfig().swing_foot_weight * 1e-4, rel=1e-3)
+    assert abs(cost[True]) < 1e-6 * cost[False]
+
+
+def test_force_aware_gain_penalises_the_foot_loads_and_still_solves_its_riccati_equation(rig):
+    h, statics, standing = rig
+    load = {"l": 0.5, "r": 0.5}
+    kwargs = dict(load=load, ctrl=standing.ctrl)
+    plain = lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), **kwargs)
+    aware = STEPPING_EXPERTS["force_aware"]
+    _, _, _, R, N = linearise(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=aware, **kwargs)
+    assert np.abs(R - np.eye(h.model.nu)).max() > 1e-3 and np.abs(N).max() > 1e-3
+    gain = lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=aware, **kwargs)
+    assert np.linalg.norm(gain - plain) > 0.1 * np.linalg.norm(plain)
+    unweighted = replace(aware, contact_force_weight=0.0, swing_foot_relative=False)
+    np.testing.assert_array_equal(
+        lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=unweighted, **kwargs), plain)

@@ -225,6 +225,11 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     assert len(per_clip) == 2  # smoke: 1 training + 1 validation behaviour per family
     # A march's reference asks no leg or spine servo for more than it can exert.
     assert (per_clip["leg_spine_feedforward_at_limit"] == 0.0).all()
+    # The measured variant goes to its own table, named in its caption.
+    assert main(["smoke", "--runs", str(tmp_path), "--candidates", "march", "--rollouts", "1",
+                 "--expert", "force_aware"]) == 0
+    assert "Stepping expert `force_aware`" in (figures / "locomotion_quality_force_aware.md").read_text()
+    assert "force_aware" not in (figures / "locomotion_quality.md").read_text()
     assert not (tmp_path / "smoke" / "data").exists()
 
 
