@@ -163,11 +163,10 @@ def foot_loads(humanoid: Humanoid, model: mujoco.MjModel, data: mujoco.MjData, c
     out, force = np.zeros(6), np.zeros(6)
     for i in range(data.ncon):
         c = data.contact[i]
-        for side, j in (("l", 0), ("r", 3)):
-            if c.geom1 in humanoid.sole_geoms[side] or c.geom2 in humanoid.sole_geoms[side]:
-                mujoco.mj_contactForce(model, data, i, force)
-                out[j] += force[0]
-                out[j + 1:j + 3] += force[0] * (c.pos[:2] - centre[j // 3]) / 0.05
+        for foot in {humanoid.sole_foot[c.geom1], humanoid.sole_foot[c.geom2]} - {-1}:
+            mujoco.mj_contactForce(model, data, i, force)
+            out[3 * foot] += force[0]
+            out[3 * foot + 1:3 * foot + 3] += force[0] * (c.pos[:2] - centre[foot]) / 0.05
     return out
 
 

@@ -109,6 +109,10 @@ class Humanoid:
         self.foot_geoms = self._geoms_below(("lfoot", "rfoot"))
         self.sole_geoms = {s: np.array([g for g in self._geoms_below((f"{s}foot",)) if m.geom_contype[g]])
                            for s in "lr"}
+        # Per geom: 0 for a left sole geom, 1 for a right one, -1 otherwise (a lookup for contact loops).
+        self.sole_foot = np.full(m.ngeom, -1)
+        for i, s in enumerate("lr"):
+            self.sole_foot[self.sole_geoms[s]] = i
         self.floor_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] == 0])
         self._lifted_models: dict[str, mujoco.MjModel] = {}
 
