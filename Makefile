@@ -70,10 +70,12 @@ figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
 # The stepping expert on every locomotion family, measured without writing a dataset
 # (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships),
-# and the force-aware variant beside it (figures/locomotion_quality_force_aware.*).
+# each family with the stepping expert it ships with; beside it the force-aware expert on every family and
+# the plain one on the side step (figures/locomotion_quality_<expert>.*).
 locomotion: $(ENV)
 	$(PY) -m hmg.collect $(SCALE) --candidates
 	$(PY) -m hmg.collect $(SCALE) --candidates --expert force_aware
+	$(PY) -m hmg.collect $(SCALE) --candidates side_step --expert plain
 
 # The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
 calibrate: $(RUNS)/data/.done

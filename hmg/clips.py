@@ -258,19 +258,21 @@ def _facing(heading: float) -> np.ndarray:
 
 
 def solve_stepping_pose(statics: Statics, qpos: np.ndarray, feet: dict, com_xy: np.ndarray,
-                        heading: float = 0.0) -> tuple[np.ndarray, float]:
+                        heading: float = 0.0, pelvis_z: float | None = None) -> tuple[np.ndarray, float]:
     """The stepping IK (`Statics.solve` with the spine's lateral bend and the pelvis roll free, the
     knees kept bent and the ankle twist bounded) for one frame: feet where `feet` say, the centre of
-    mass at `com_xy`, the pelvis free in height and facing `heading`."""
-    return statics.solve(qpos, feet, com_xy, None, upright=_facing(heading), free_joints=SPINE_ROLL,
+    mass at `com_xy`, the pelvis facing `heading` at height `pelvis_z` (free if None)."""
+    return statics.solve(qpos, feet, com_xy, pelvis_z, upright=_facing(heading), free_joints=SPINE_ROLL,
                          roll_weight=STEPPING_ROLL_WEIGHT, preferences=STEPPING_PREFERENCES,
                          bounds=STEPPING_BOUNDS)
 
 
-def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behaviour) -> np.ndarray:
+def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behaviour,
+                hold_pelvis_height: bool = False) -> np.ndarray:
     """qpos per frame: IK at keyframes (warm-started), linear interpolation in between. Stepping
     frees the spine's lateral bend and the pelvis roll, which single support needs (the ankle has
-    no roll joint)."""
+    no roll joint). With `hold_pelvis_height` every stepping frame keeps the pelvis at the height
+    that the first frame's stepping pose has (see `SteppingConfig.hold_pelvis_height`)."""
     joints, pelvis, com = targets(humanoid, standing.qpos, behaviour)
     statics.kinematics(standing.qpos)
     com0 = statics.com()[:2]
@@ -281,6 +283,10 @@ def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behav
     every = 1 if plan is not None else KEYFRAME_EVERY
     keys = sorted(set(range(0, n, every)) | {n - 1})
     q = standing.qpos.copy()
+    pelvis_z = None
+    if plan is not None and hold_pelvis_height:
+        q[humanoid.qpos_idx] = joints[0]
+        pelvis_z = float(solve_stepping_pose(statics, q, plan.footprints(0), plan.com[0] + com[0], plan.heading[0])[0][2])
     key_poses = []
     for k in keys:
         q = q.copy()
@@ -288,7 +294,8 @@ def solve_poses(humanoid: Humanoid, statics: Statics, standing, behaviour: Behav
         if plan is None:
             q, err = statics.solve(q, standing.feet, com0 + com[k], pelvis[k])
         else:
-            q, err = solve_stepping_pose(statics, q, plan.footprints(k), plan.com[k] + com[k], plan.heading[k])
+            q, err = solve_stepping_pose(statics, q, plan.footprints(k), plan.com[k] + com[k], plan.heading[k],
+                                         pelvis_z)
         if err > 2e-3:
             raise InfeasibleBehaviour(f"{behaviour.name}: IK error {err * 1000:.1f} mm at frame {k}")
         key_poses.append(q)

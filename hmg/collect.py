@@ -33,8 +33,8 @@ from tqdm.auto import tqdm
 from hmg import clips as C
 from hmg.balance import Statics
 from hmg.config import FAMILIES, LOCOMOTION_FAMILIES, DataConfig, load_params
-from hmg.expert import (STEPPING_EXPERTS, Reference, Standing, SteppingConfig, TrackingExpert,
-                        build_standing, fallen, feedforward, gain_schedule)
+from hmg.expert import (SHIPPED_STEPPING_EXPERT, STEPPING_EXPERTS, Reference, Standing, SteppingConfig,
+                        TrackingExpert, build_standing, fallen, feedforward, gain_schedule)
 from hmg.h5layout import DataError, write_clip_file, write_dataset_metrics
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP, EMBEDDED_OBSERVABLES
@@ -98,10 +98,15 @@ def run_episode(h: Humanoid, tracked: Tracked, start: int, n_steps: int, noise: 
 
 
 def track(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Behaviour,
-          reference: Reference | None = None, stepping: SteppingConfig = STEPPING_EXPERTS["shipped"]) -> Tracked:
+          reference: Reference | None = None, stepping: SteppingConfig | None = None) -> Tracked:
+    """The behaviour's expert, from `reference` or built; a stepping one with `stepping` (default:
+    the expert its family ships with, `SHIPPED_STEPPING_EXPERT`)."""
     if reference is None:
-        poses = C.solve_poses(h, statics, standing, behaviour)
         plan = C.step_plan(standing, behaviour)
+        if plan is not None and stepping is None:
+            stepping = STEPPING_EXPERTS[SHIPPED_STEPPING_EXPERT[behaviour.family]]
+        poses = C.solve_poses(h, statics, standing, behaviour,
+                              hold_pelvis_height=plan is not None and stepping.hold_pelvis_height)
         reference = feedforward(h, statics, poses, CONTROL_TIMESTEP, stepping=plan is not None)
         if plan is not None:  # stepping: gains along the reference instead of the standing one
             reference = gain_schedule(h, statics, reference, plan.left_load, GAIN_EVERY, stepping=stepping)
@@ -240,7 +245,7 @@ def _clip_job(job: tuple[C.Behaviour, DataConfig, RunPaths]) -> dict:
     return row
 
 
-def _candidate_job(job: tuple[C.Behaviour, DataConfig, SteppingConfig]) -> dict:
+def _candidate_job(job: tuple[C.Behaviour, DataConfig, SteppingConfig | None]) -> dict:
     behaviour, cfg, stepping = job
     h, statics, standing = _worker["h"], _worker["statics"], _worker["standing"]
     start = time.process_time()
@@ -254,10 +259,12 @@ def _candidate_job(job: tuple[C.Behaviour, DataConfig, SteppingConfig]) -> dict:
 def measure_candidates(cfg: DataConfig, families: tuple[str, ...], paths: RunPaths, expert: str = "shipped",
                        progress: bool = True) -> list[dict]:
     """Expert quality of families that a dataset does not (yet) ship: each behaviour's expert built
-    as collection would (without resampling; stepping with `STEPPING_EXPERTS[expert]`) and measured
-    as in the expert-quality table, with its CPU cost. Nothing is written to the datasets."""
+    as collection would (without resampling; stepping with the family's shipped expert, or with
+    `STEPPING_EXPERTS[expert]` for every family) and measured as in the expert-quality table, with its
+    CPU cost. Nothing is written to the datasets."""
     per_family = cfg.train_per_family + cfg.val_per_family
-    jobs = [(C.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg, STEPPING_EXPERTS[expert])
+    stepping = None if expert == "shipped" else STEPPING_EXPERTS[expert]
+    jobs = [(C.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg, stepping)
             for f in families for i in range(per_family)]
     with _pool(cfg.workers, paths.clips) as pool:
         return list(tqdm(pool.imap(_candidate_job, jobs), total=len(jobs), desc="candidates", disable=not progress))
@@ -354,9 +361,9 @@ def main(argv: list[str] | None = None) -> int:
                         "into the locomotion-quality table; no dataset is written")
     p.add_argument("--rollouts", type=int, default=8,
                    help="with --candidates: noisy rollouts per behaviour (default 8)")
-    p.add_argument("--expert", choices=tuple(STEPPING_EXPERTS), default="shipped",
-                   help="with --candidates: the stepping expert to measure (default: the shipped one; "
-                        "another one writes locomotion_quality_<expert>)")
+    p.add_argument("--expert", choices=("shipped", *STEPPING_EXPERTS), default="shipped",
+                   help="with --candidates: the stepping expert to measure on every family (default: "
+                        "each family's shipped one; another one writes locomotion_quality_<expert>)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     params = load_params(args.scale)

@@ -16,10 +16,10 @@ reference carries its own gains (`gain_schedule`), one discounted LQR every 0.18
 reference's pose, its balance cost taken about the feet in proportion to their planned load, and a
 foot that carries under 15 % linearised as if lifted (its unilateral contacts cannot pull, as a
 linearised contact would) and its world pose held by the cost. `TrackingExpert.label(data, k)`
-interpolates between them; in-place behaviours keep the one standing gain. A second stepping
-expert, `STEPPING_EXPERTS["force_aware"]` (the swing foot held relative to the stance foot, each
-foot's floor load penalised as the feasibility study recommends), is measured beside the shipped one
-by `make locomotion` and not shipped: it keeps more side steps up and fewer marches.
+interpolates between them; in-place behaviours keep the one standing gain. The side step ships with
+a second stepping expert, `STEPPING_EXPERTS["force_aware"]`: the swing foot held relative to the
+stance foot, each foot's floor load penalised as the feasibility study recommends, and the pelvis
+kept at one height. It keeps more side steps up and fewer marches (`SHIPPED_STEPPING_EXPERT`).
 """
 from __future__ import annotations
 
@@ -55,8 +55,8 @@ class LQRConfig:
 
 @dataclass(frozen=True)
 class SteppingConfig:
-    """What only a stepping reference's gains use (apart from LQRConfig, so that tuning them leaves
-    the cached standing gain, and with it every in-place behaviour, as it is)."""
+    """What only a stepping reference's posture and gains use (apart from LQRConfig, so that tuning
+    them leaves the cached standing gain, and with it every in-place behaviour, as it is)."""
     light_load: float = 0.15        # below this share of the weight a foot is linearised as lifted
     # A lifted foot's position and orientation error: without it the LQR lets the swing leg serve
     # as a counterweight and the foot lands 5-11 cm off its foothold (clean march, then a fall).
@@ -70,12 +70,20 @@ class SteppingConfig:
     # control step, deviating from the reference's: a linearised contact can pull, the floor cannot,
     # and in a wide double support the LQR otherwise lifts the foot that has just landed.
     contact_force_weight: float = 0.0
+    # The reference's pelvis kept at the height of its first frame (`clips.solve_poses`). Free, the
+    # IK lifts it 3-4 cm and straightens the knees onto their bound whenever a foot is set out by
+    # 3 cm or more, so a side step's body changes posture during each swing.
+    hold_pelvis_height: bool = False
 
 
-# The shipped stepping expert, and the variant that `make locomotion` measures beside it
-# (figures/locomotion_quality_force_aware.md).
-STEPPING_EXPERTS = {"shipped": SteppingConfig(),
-                    "force_aware": SteppingConfig(swing_foot_relative=True, contact_force_weight=1e-6)}
+# The stepping experts that `make locomotion` measures on every family (figures/locomotion_quality_<name>.md),
+# and the one each family ships with: force_aware keeps 33/40 noisy side steps up (plain: 5/40) but
+# 11/40 marches (plain: 36/40).
+STEPPING_EXPERTS = {"plain": SteppingConfig(),
+                    "force_aware": SteppingConfig(swing_foot_relative=True, contact_force_weight=1e-6,
+                                                  hold_pelvis_height=True)}
+SHIPPED_STEPPING_EXPERT = {"march": "plain", "side_step": "force_aware", "turn": "plain", "walk": "plain",
+                           "march_gesture": "plain"}
 
 
 @dataclass

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from hmg.expert import SHIPPED_STEPPING_EXPERT
+
 
 def save_table(df: pd.DataFrame, directory: str | os.PathLike, name: str, caption: str) -> list[Path]:
     """`name`.md (caption above the table), `name`.csv and `name`.tex in `directory`."""
@@ -64,8 +66,12 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
     if costs:
         caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "
                     "to build one behaviour's expert and per 10-s rollout (targets ≤ 60 s and ≤ 0.5 s).")
-    if expert != "shipped":
-        caption += f" Stepping expert `{expert}` (hmg.expert.STEPPING_EXPERTS), not the shipped one."
+    stepping = [f for f in SHIPPED_STEPPING_EXPERT if f in set(per_clip["family"])]
+    if expert == "shipped" and stepping:
+        caption += " Stepping experts: " + ", ".join(
+            f"{f} `{SHIPPED_STEPPING_EXPERT[f]}`" for f in stepping) + " (hmg.expert.SHIPPED_STEPPING_EXPERT)."
+    elif expert != "shipped":
+        caption += f" Stepping expert `{expert}` (hmg.expert.STEPPING_EXPERTS) on every family."
     save_table(table, directory, name, caption)
     save_table(per_clip, directory, f"{name}_per_clip", f"Expert quality per behaviour, scale `{params.scale}`"
                + (" (candidates, not shipped)." if costs else "."))

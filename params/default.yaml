@@ -1,12 +1,12 @@
 # Default scale: the embedded study on a laptop CPU, with a dataset the project simulates itself.
 scale: default
 data:
-  # The in-place families and, of the stepping ones, march and turn: those whose expert keeps >= 80 %
-  # of noisy rollouts up (figures/locomotion_quality.md; side step and walk do not).
+  # The in-place families and, of the stepping ones, march, turn and side step: those whose expert keeps
+  # >= 80 % of noisy rollouts up (figures/locomotion_quality.md; walk and march with a gesture do not).
   families: [stand, wave, arm_swing, arms_raise, reach, head, twist, side_bend, fwd_bend, squat,
-             weight_shift, sway, combo, turn, march]
-  train_per_family: 4     # 60 training behaviours
-  val_per_family: 1       # 15 held-out validation behaviours
+             weight_shift, sway, combo, turn, march, side_step]
+  train_per_family: 4     # 64 training behaviours
+  val_per_family: 1       # 16 held-out validation behaviours
   duration: [6.0, 10.0]
   small_rollouts: 2       # Small: S = R = 2 per snippet
   large_rollouts: 20      # Large: S = R = 20 (10 x Small, as MoCapAct's 10/10 vs 100/100)
@@ -39,13 +39,13 @@ study:
   seeds: [0, 1, 2]
   ablation_seeds: [0]
   jobs: 2
-  train_prompts: 1          # 60 training behaviours x 1 prompt x 3 seeds = 180 episodes per model
-  val_prompts: 4            # 15 validation behaviours x 4 prompts x 3 seeds = 180 episodes per model
+  train_prompts: 1          # 64 training behaviours x 1 prompt x 3 seeds = 192 episodes per model
+  val_prompts: 4            # 16 validation behaviours x 4 prompts x 3 seeds = 192 episodes per model
   pushes: [10, 20, 30]      # N·s on the pelvis (70 kg: 0.14-0.43 m/s); the expert stands 77 % at 20
   push_seconds: 3.0
   long_seconds: 60.0
   long_noise: 0.2           # with 0.1 every learned policy stood 60 s (the expert 17 %)
-  stress_prompts: 1         # 75 behaviours x 3 seeds = 225 episodes per model and condition
+  stress_prompts: 1         # 80 behaviours x 3 seeds = 240 episodes per model and condition
   continuation_seconds: 3.0
 # make calibrate: one seed per point, the remaining train parameters as above.
 calibration:

@@ -81,6 +81,29 @@ def test_a_wide_stance_keeps_both_soles_flat_on_bent_knees(rig):
         assert low - 0.02 < angle < high + 0.02, joint
 
 
+def test_a_held_pelvis_keeps_the_narrow_stance_posture_where_a_free_one_straightens_the_knees(rig):
+    """A foot set 6 cm out: with the pelvis free the stepping IK lifts it 3 cm onto straight knees
+    (and in single support bends the spine sideways); at the narrow stance's height, as a side step's
+    reference holds it, the knees stay as bent as in the narrow stance."""
+    h, statics, standing = rig
+    knees = [h.qpos_idx[h.joint_names.index(f"{s}tibiarx")] for s in "lr"]
+    spine = [h.qpos_idx[h.joint_names.index(j)] for j in C.SPINE_ROLL]
+    def centre(feet):
+        return 0.5 * np.array([feet["l"].x + feet["r"].x, feet["l"].y + feet["r"].y])
+
+    narrow, _ = C.solve_stepping_pose(statics, standing.qpos, standing.feet, centre(standing.feet))
+    feet = dict(standing.feet, r=replace(standing.feet["r"], y=standing.feet["r"].y - 0.06))
+    over_left = C.gait._stance_target(np.array([feet["l"].x, feet["l"].y, feet["l"].yaw, 0.0]), "l")
+    free, err = C.solve_stepping_pose(statics, narrow, feet, centre(feet))
+    assert err < 1e-5 and free[2] > narrow[2] + 0.02 and free[knees].min() < 0.25
+    held, err = C.solve_stepping_pose(statics, narrow, feet, centre(feet), pelvis_z=narrow[2])
+    assert err < 1e-5 and held[2] == pytest.approx(narrow[2], abs=1e-4)
+    np.testing.assert_allclose(held[knees], narrow[knees], atol=0.03)
+    alone_free, _ = C.solve_stepping_pose(statics, narrow, feet, over_left)
+    alone_held, err = C.solve_stepping_pose(statics, narrow, feet, over_left, pelvis_z=narrow[2])
+    assert err < 1e-5 and abs(alone_held[spine].sum()) < abs(alone_free[spine].sum()) - 0.1
+
+
 def test_ik_refuses_a_preference_on_a_joint_it_does_not_move(rig):
     h, statics, standing = rig
     centre = np.zeros(2)

@@ -9,7 +9,7 @@ from hmg import gait
 from hmg.balance import Footprint, Statics
 from hmg.collect import track
 from hmg.config import LOCOMOTION_FAMILIES, load_params
-from hmg.expert import Reference, build_standing, fallen
+from hmg.expert import SHIPPED_STEPPING_EXPERT, STEPPING_EXPERTS, Reference, build_standing, fallen
 from hmg.humanoid import Humanoid, is_leg_or_spine
 from hmg.layout import CONTROL_TIMESTEP
 from hmg.paths import FIGURES
@@ -170,6 +170,29 @@ def test_walk_moves_the_pelvis_forward_by_the_planned_distance(march):
     planned = behaviour.steps[0][1]
     assert abs(pelvis[-1, 0] - pelvis[0, 0] - planned) < 0.25 * planned
     assert abs(pelvis[-1, 1] - pelvis[0, 1]) < 0.25 * planned  # forward, not sideways
+
+
+def test_side_step_sets_the_foot_out_by_the_planned_width_and_back_on_a_held_pelvis(march):
+    """The side step ships with the force-aware expert, whose reference keeps the pelvis at one height."""
+    h, statics, standing, _, _ = march
+    behaviour = C.sample_behaviour("side_step", 0, seed=0, duration=8.0)
+    tracked = track(h, statics, standing, behaviour)
+    assert STEPPING_EXPERTS[SHIPPED_STEPPING_EXPERT["side_step"]].hold_pelvis_height
+    # Within 1 cm after the inverse-dynamics re-balance (free, a side step's pelvis height varies by 6 cm).
+    assert np.ptp(tracked.expert.ref.qpos[:, 2]) < 0.01
+    touching, _, feet, _ = clean_rollout(h, tracked)
+    side, _, width, _ = behaviour.steps[0]
+    i = "lr".index(side)
+    plan = C.step_plan(standing, behaviour)
+    out = np.flatnonzero(np.isclose(plan.feet[side][:, 1], standing.feet[side].y + width) & (plan.feet[side][:, 3] == 0))
+    k = out[len(out) // 2]  # mid-way through the stance on the foot set out
+    assert touching[k, i] and abs(feet[k, i, 1] - feet[0, i, 1] - width) < 0.2 * abs(width)
+    assert abs(feet[-1, i, 1] - feet[0, i, 1]) < 0.2 * abs(width)  # and back where it stood
+
+
+def test_every_stepping_family_ships_with_a_named_expert():
+    assert set(SHIPPED_STEPPING_EXPERT) == set(LOCOMOTION_FAMILIES)
+    assert set(SHIPPED_STEPPING_EXPERT.values()) <= set(STEPPING_EXPERTS)
 
 
 def test_single_support_leaves_the_stance_ankle_servo_room_to_push(march):
