@@ -68,10 +68,10 @@ metrics:     $(NB_DIR)/06_metrics.ipynb
 qualitative: $(NB_DIR)/07_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
-# The stepping expert on every locomotion family, measured without writing a dataset
-# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships),
-# each family with the stepping expert it ships with; beside it the force-aware expert on every family and
-# the plain one on the side step (figures/locomotion_quality_<expert>.*).
+# Every locomotion family with the stepping expert it ships with, measured without writing a dataset
+# (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships);
+# beside it the force-aware expert on every family and the plain one on the side step
+# (figures/locomotion_quality_<expert>.*).
 locomotion: $(ENV)
 	$(PY) -m hmg.collect $(SCALE) --candidates
 	$(PY) -m hmg.collect $(SCALE) --candidates --expert force_aware
