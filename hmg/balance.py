@@ -21,6 +21,7 @@ LEG_JOINTS = tuple(f"{s}{j}" for s in "lr" for j in
                    ("femurrx", "femurry", "femurrz", "tibiarx", "footrx", "footrz", "toesrx"))
 UPRIGHT_QUAT = np.array([0.859, 1.0, 1.0, 0.859]) / np.linalg.norm([0.859, 1.0, 1.0, 0.859])
 STANCE_HALF_WIDTH = 0.10  # metres, foot centre to the body's sagittal plane
+
 # A-pose arms (left and right rz mirrored); everything else at zero unless a behaviour moves it.
 A_POSE = {"lhumerusrz": 1.0, "rhumerusrz": -1.0, "lradiusrx": 0.3, "rradiusrx": 0.3}
 STANDING_PENETRATION = 1.5e-4  # m: how far the soles sink in to carry the body
@@ -271,6 +272,11 @@ class Statics:
         h = self.h
         q = qpos[h.qpos_idx]
         return (joint_torque - h.bias0 + h.kp * q) / h.gain
+
+
+def other_foot(side: str) -> str:
+    """'r' for 'l' and 'l' for 'r'."""
+    return "r" if side == "l" else "l"
 
 
 def a_pose(humanoid: Humanoid) -> np.ndarray:

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from hmg import gait
-from hmg.balance import STANCE_HALF_WIDTH, UPRIGHT_QUAT, Statics
+from hmg.balance import STANCE_HALF_WIDTH, UPRIGHT_QUAT, Statics, other_foot
 from hmg.config import FAMILIES, IN_PLACE_FAMILIES, LOCOMOTION_FAMILIES
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP
@@ -157,7 +157,7 @@ def _family_channels(family: str, rng: np.random.Generator, amp: float = 1.0) ->
 def _footsteps(family: str, rng: np.random.Generator, amp: float) -> tuple:
     """Two quasi-static steps (see `gait`): offsets of the swing foot from its standing footprint."""
     U, first = rng.uniform, str(rng.choice(["l", "r"]))
-    other = "r" if first == "l" else "l"
+    other = other_foot(first)
     if family in ("march", "march_gesture"):  # each foot lifts and lands where it stood
         return ((first, 0.0, 0.0, 0.0), (other, 0.0, 0.0, 0.0))
     if family == "side_step":   # one foot steps out and back

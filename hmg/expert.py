@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from hmg.balance import STANCE_HALF_WIDTH, STANDING_PENETRATION, Footprint, Statics, a_pose
+from hmg.balance import STANCE_HALF_WIDTH, STANDING_PENETRATION, Footprint, Statics, a_pose, other_foot
 from hmg.humanoid import SUBSTEPS, Humanoid
 
 FALL_HEAD_HEIGHT = 1.2  # metres; standing head height is about 1.79 m
@@ -148,7 +148,7 @@ def linearise(humanoid: Humanoid, statics: Statics, qpos, act, cfg: LQRConfig,
     if floating:  # the foot's pose in the world (the stance foot stands still) or relative to it
         jp, jr = foot[floating]
         if stepping.swing_foot_relative:
-            stance = foot["r" if floating == "l" else "l"]
+            stance = foot[other_foot(floating)]
             jp, jr = jp - stance[0], jr - stance[1]
         Q[:nv, :nv] += (stepping.swing_foot_weight * jp.T @ jp
                         + stepping.swing_foot_rotation_weight * jr.T @ jr)

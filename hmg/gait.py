@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hmg.balance import Footprint
+from hmg.balance import Footprint, other_foot
 from hmg.layout import CONTROL_TIMESTEP
 
 COM_AHEAD = -0.04      # m: over a flat stance foot the pressure centre lies 4 cm behind the sole points' mean
@@ -97,7 +97,7 @@ def plan(stand: dict[str, Footprint], steps: tuple[tuple[str, float, float, floa
     shifts, swings = [], []
     now, at = timing.start, centre
     for i, (side, x, y, yaw) in enumerate(steps):
-        stance = "r" if side == "l" else "l"
+        stance = other_foot(side)
         if i and steps[i - 1][0] == side:  # the same foot again: put weight on it in between
             mid = 0.5 * (pose["l"][:2] + pose["r"][:2])
             shifts.append((now, now + timing.shift, at, mid))

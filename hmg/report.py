@@ -66,7 +66,8 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
     if costs:
         caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "
                     "to build one behaviour's expert and per 10-s rollout (targets ≤ 60 s and ≤ 0.5 s).")
-    stepping = [f for f in SHIPPED_STEPPING_EXPERT if f in set(per_clip["family"])]
+    present = set(per_clip["family"])
+    stepping = [f for f in SHIPPED_STEPPING_EXPERT if f in present]
     if expert == "shipped" and stepping:
         caption += " Stepping experts: " + ", ".join(
             f"{f} `{SHIPPED_STEPPING_EXPERT[f]}`" for f in stepping) + " (hmg.expert.SHIPPED_STEPPING_EXPERT)."
