@@ -62,27 +62,36 @@ class Statics:
         names = humanoid.joint_names
         self.leg = np.array([names.index(j) for j in LEG_JOINTS])
         self.leg_nominal = np.array([_LEG_NOMINAL.get(j[1:], 0.0) for j in LEG_JOINTS])
-        self.sole_points = {side: self._sole_geoms(side) for side in "lr"}
+        self.sole_points = {side: self._sole_points(side) for side in "lr"}
 
-    def _sole_geoms(self, side):
-        """(geom id, half length along the geom's axis, radius) of the foot's capsules and toe spheres."""
+    def _sole_points(self, side):
+        """Per sole point (each capsule end, each toe sphere's centre): its geom, its offset along
+        the geom's axis (-half length, +half length, or 0) and the geom's radius."""
         m = self.m
         capsule = mujoco.mjtGeom.mjGEOM_CAPSULE
-        return [(g, m.geom_size[g, 1] if m.geom_type[g] == capsule else 0.0, m.geom_size[g, 0])
-                for g in self.h.sole_geoms[side]]
+        points = [(g, sign * m.geom_size[g, 1], m.geom_size[g, 0]) for g in self.h.sole_geoms[side]
+                  for sign in ((-1.0, 1.0) if m.geom_type[g] == capsule else (0.0,))]
+        geom, offset, radius = (np.array(c) for c in zip(*points))
+        return geom, offset, radius
 
     # -- kinematics -----------------------------------------------------------------------
+    def _sole_ends(self, side: str) -> np.ndarray:
+        """The centres of the sole's capsule ends and toe spheres, (n, 3), after kinematics."""
+        geom, offset, _ = self.sole_points[side]
+        axes = self.d.geom_xmat[geom][:, 2::3]  # each geom's z axis (third column)
+        return self.d.geom_xpos[geom] + offset[:, None] * axes
+
     def sole(self, side: str) -> np.ndarray:
         """Lowest points of the sole's capsule ends and toe spheres, (n, 3), after kinematics."""
-        d, pts = self.d, []
-        for g, half, radius in self.sole_points[side]:
-            centre, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3)[:, 2]
-            ends = (centre,) if half == 0.0 else (centre - half * axis, centre + half * axis)
-            pts.extend(e - np.array([0.0, 0.0, radius]) for e in ends)
-        return np.array(pts)
+        pts = self._sole_ends(side)
+        pts[:, 2] -= self.sole_points[side][2]
+        return pts
 
     def footprint(self, side: str) -> Footprint:
-        pts = self.sole(side)
+        return self._footprint(self.sole(side), side)
+
+    def _footprint(self, pts: np.ndarray, side: str) -> Footprint:
+        """The footprint of the sole points `pts` (`sole(side)`)."""
         axis = self.d.geom_xmat[self.sole_points[side][0][0]].reshape(3, 3)[:, 2]  # along the sole
         axis = axis if axis[0] >= 0 else -axis  # heel to toe: forward when standing
         yaw = np.arctan2(axis[1], axis[0])
@@ -100,45 +109,47 @@ class Statics:
     # -- IK -------------------------------------------------------------------------------
     def _sole_jacobian(self, side: str) -> np.ndarray:
         """d(sole points)/d(qvel), (n, 3, nv), matching `sole` point for point."""
-        m, d, jacs = self.m, self.d, []
-        for g, half, radius in self.sole_points[side]:
-            centre, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3)[:, 2]
-            ends = (centre,) if half == 0.0 else (centre - half * axis, centre + half * axis)
-            for e in ends:
-                jp = np.zeros((3, m.nv))
-                # The lowest point moves with the capsule end's centre (the offset stays vertical).
-                mujoco.mj_jac(m, d, jp, None, e, m.geom_bodyid[g])
-                jacs.append(jp)
-        return np.array(jacs)
+        m, geom = self.m, self.sole_points[side][0]
+        ends = self._sole_ends(side)
+        jacs = np.zeros((len(geom), 3, m.nv))
+        for jp, e, g in zip(jacs, ends, geom):
+            # The lowest point moves with the capsule end's centre (the offset stays vertical).
+            mujoco.mj_jac(m, self.d, jp, None, e, m.geom_bodyid[g])
+        return jacs
 
     def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs, soft_terms: _SoftTerms,
-                     roll_weight):
+                     roll_weight, jacobian: bool = True):
         """Weighted residual (hard constraints x100, then soft preferences), its Jacobian over
-        `dofs`, and the largest hard-constraint error."""
+        `dofs` (None unless `jacobian`: a rejected trial step needs none), and the largest
+        hard-constraint error."""
         m, h = self.m, self.h
         self.kinematics(q)
         rows, jac = [], []
         for side, fp in feet.items():
-            pts, jp = self.sole(side), self._sole_jacobian(side)
+            pts = self.sole(side)
             rows.append(pts[:, 2] - fp.z)
-            jac.append(jp[:, 2])
-            now = self.footprint(side)
+            now = self._footprint(pts, side)
             rows.append([now.x - fp.x, now.y - fp.y])
-            jac.append(jp[:, :2].mean(axis=0))
+            if jacobian:
+                jp = self._sole_jacobian(side)
+                jac += [jp[:, 2], jp[:, :2].mean(axis=0)]
             if not free_yaw:
-                jr = np.zeros((3, m.nv))
-                mujoco.mj_jacBody(m, self.d, None, jr, h.body_names.index(f"{side}foot"))
                 rows.append([0.1 * np.sin(now.yaw - fp.yaw)])
-                jac.append(0.1 * np.cos(now.yaw - fp.yaw) * jr[2:3])
-        jc = np.zeros((3, m.nv))
-        mujoco.mj_jacSubtreeCom(m, self.d, jc, h.root_body)
+                if jacobian:
+                    jr = np.zeros((3, m.nv))
+                    mujoco.mj_jacBody(m, self.d, None, jr, h.body_names.index(f"{side}foot"))
+                    jac.append(0.1 * np.cos(now.yaw - fp.yaw) * jr[2:3])
         rows.append(self.com()[:2] - com_xy)
-        jac.append(jc[:2])
+        if jacobian:
+            jc = np.zeros((3, m.nv))
+            mujoco.mj_jacSubtreeCom(m, self.d, jc, h.root_body)
+            jac.append(jc[:2])
         if pelvis_z is not None:
-            jp = np.zeros((3, m.nv))
-            mujoco.mj_jacBody(m, self.d, jp, None, h.root_body)
             rows.append([self.d.xpos[h.root_body, 2] - pelvis_z])
-            jac.append(jp[2:3])
+            if jacobian:
+                jp = np.zeros((3, m.nv))
+                mujoco.mj_jacBody(m, self.d, jp, None, h.root_body)
+                jac.append(jp[2:3])
         hard = np.concatenate([np.ravel(r) for r in rows])
         # Soft: root near upright (rotation in the root's axes: x sideways, y up, z forward, so
         # z is the pelvis roll), legs near their nominal angles, freed joints near their start.
@@ -151,13 +162,16 @@ class Statics:
         angles = q[h.qpos_idx[t.joints]]
         outside = angles[t.bounded] - np.clip(angles[t.bounded], t.low, t.high)
         root_w = np.array([0.3, 0.3, roll_weight])
-        soft = np.r_[root_w * rotvec, t.weight * (angles - t.nominal), t.bound_weight * outside]
+        soft = np.concatenate([root_w * rotvec, t.weight * (angles - t.nominal), t.bound_weight * outside])
+        residual = np.concatenate([100.0 * hard, soft])
+        if not jacobian:
+            return residual, None, float(np.abs(hard).max())
         J_soft = np.zeros((len(soft), len(dofs)))
         J_soft[0:3, 3:6] = np.diag(root_w)
         J_soft[3:3 + len(t.joints), 6:] = np.diag(t.weight)
         J_soft[3 + len(t.joints) + np.arange(len(t.bounded)), 6 + t.bounded] = t.bound_weight * (outside != 0.0)
         J = np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
-        return np.r_[100.0 * hard, soft], J, float(np.abs(hard).max())
+        return residual, J, float(np.abs(hard).max())
 
     def solve(self, qpos: np.ndarray, feet: dict[str, Footprint], com_xy: np.ndarray,
               pelvis_z: float | None, upright: np.ndarray = UPRIGHT_QUAT,
@@ -212,9 +226,9 @@ class Statics:
             trial = q.copy()
             mujoco.mj_integratePos(m, trial, dq, 1.0)
             trial[h.qpos_idx[joints]] = np.clip(trial[h.qpos_idx[joints]], lo, hi)
-            r2, J2, err2 = self._ik_residual(trial, *args)
+            r2 = self._ik_residual(trial, *args, jacobian=False)[0]
             if r2 @ r2 < r @ r:
-                q, r, J, err = trial, r2, J2, err2
+                q, r, J, err = trial, *self._ik_residual(trial, *args)
                 damping = max(damping / 3.0, 1e-9)
             else:
                 damping *= 4.0

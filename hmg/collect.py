@@ -311,9 +311,14 @@ def collect(cfg: DataConfig, paths: RunPaths, progress: bool = True) -> list[dic
     """Build the embedded Small and Large sets; returns one expert-quality row per clip."""
     train, val = C.Catalogue(cfg.families, cfg.train_per_family, cfg.val_per_family, cfg.duration, cfg.seed).draw()
     _start_or_resume(cfg, paths)
-    jobs = [(b, cfg, paths) for b in train + val]
+    behaviours = train + val
+    # Stepping clips first (their experts take longest): no process is left with one at the end.
+    order = sorted(range(len(behaviours)), key=lambda i: (not behaviours[i].steps, -behaviours[i].n_frames))
+    rows = [None] * len(behaviours)
     with _pool(cfg.workers, paths.clips) as pool:
-        rows = list(tqdm(pool.imap(_clip_job, jobs), total=len(jobs), desc="clips", disable=not progress))
+        done = pool.imap(_clip_job, [(behaviours[i], cfg, paths) for i in order])
+        for i, row in zip(order, tqdm(done, total=len(order), desc="clips", disable=not progress)):
+            rows[i] = row
     for s in SETS:
         C.write_splits(paths.dataset(s) / "clip_splits", [b.name for b in train], [b.name for b in val])
         write_dataset_metrics(paths.dataset(s))

@@ -91,6 +91,7 @@ class Humanoid:
         self.root_body = physics.bind(walker.root_body).element_id
         self.head_body = physics.bind(walker.head).element_id
         self.end_effector_bodies = np.array([physics.bind(b).element_id for b in walker.end_effectors])
+        self._appendages = np.r_[self.end_effector_bodies, self.head_body]
         self.body_names = tuple(m.body(i).name.split("/")[-1] for i in range(m.nbody))
         # The 31 bodies that dm_control's tracking tasks compare with the reference (all but root).
         self.tracking_bodies = np.array([physics.bind(b).element_id for b in walker.mocap_tracking_bodies])
@@ -185,7 +186,7 @@ class Humanoid:
         """The walker observables that we store, computed from raw MjData as dm_control does."""
         root_xmat = data.xmat[self.root_body].reshape(3, 3)
         root_xpos = data.xpos[self.root_body]
-        appendages = np.r_[self.end_effector_bodies, self.head_body]
+        appendages = self._appendages
         s = data.sensordata
         return {
             "actuator_activation": data.act.copy(),

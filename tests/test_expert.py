@@ -3,10 +3,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.linalg import solve_discrete_are
 
+from hmg import expert
 from hmg.balance import Statics
 from hmg.expert import (STEPPING_EXPERTS, LQRConfig, Reference, SteppingConfig, TrackingExpert, build_standing,
-                        fallen, foot_load_jacobian, foot_loads, linearise, lqr_gain)
+                        fallen, foot_load_jacobian, foot_loads, linearise, lqr_gain, solve_riccati)
 from hmg.humanoid import Humanoid
 
 
@@ -108,3 +110,19 @@ def test_force_aware_gain_penalises_the_foot_loads_and_still_solves_its_riccati_
     unweighted = replace(aware, contact_force_weight=0.0, swing_foot_relative=False)
     np.testing.assert_array_equal(
         lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=unweighted, **kwargs), plain)
+
+
+def test_riccati_by_doubling_matches_scipys_qz_and_refuses_an_unstabilisable_system(rig, monkeypatch):
+    h, statics, standing = rig
+    A, B, Q, R, N = linearise(h, statics, standing.qpos, standing.ctrl, LQRConfig(), load={"l": 0.5, "r": 0.5},
+                              ctrl=standing.ctrl, stepping=STEPPING_EXPERTS["force_aware"])
+    g = np.sqrt(LQRConfig().discount)
+    P_qz = solve_discrete_are(g * A, g * B, Q, R, s=N)
+    with monkeypatch.context() as m:  # doubling alone: the QZ fallback would fail loudly
+        m.setattr(expert, "solve_discrete_are", lambda *a, **k: pytest.fail("fell back on QZ"))
+        P, K = solve_riccati(g * A, g * B, Q, R, N)
+    assert np.abs(P - P_qz).max() < 1e-8 * np.abs(P_qz).max()
+    assert np.abs(np.linalg.eigvals(g * (A - B @ K))).max() < 1.0
+    # An unstable mode that the input cannot reach: no stabilising solution exists.
+    with pytest.raises(np.linalg.LinAlgError):
+        solve_riccati(np.diag([1.2, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1))
