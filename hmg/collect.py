@@ -238,7 +238,8 @@ def _clip_job(job: tuple[C.Behaviour, DataConfig, RunPaths]) -> dict:
     row_file = paths.clips / f"{name}.quality.json"
     if row_file.exists():
         return json.loads(row_file.read_text())
-    row = quality(h, tracked, cfg.quality_rollouts, cfg.noise, cfg.seed)
+    n_noisy = cfg.locomotion_quality_rollouts if tracked.behaviour.steps else cfg.quality_rollouts
+    row = quality(h, tracked, n_noisy, cfg.noise, cfg.seed)
     tmp = row_file.with_suffix(".tmp")
     tmp.write_text(json.dumps(row))
     os.replace(tmp, row_file)

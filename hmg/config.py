@@ -37,7 +37,9 @@ class DataConfig:
     noise: float = 0.1
     """Std of the Gaussian action noise executed during collection (the label stays clean)."""
     quality_rollouts: int = 3
-    """Noisy 10-s rollouts per behaviour for the expert-quality table (plus one clean)."""
+    """Noisy 10-s rollouts per in-place behaviour for the expert-quality table (plus one clean)."""
+    locomotion_quality_rollouts: int = 8
+    """The same per locomotion behaviour: its family ships only at >= 80 % noisy survival."""
     seed: int = 0
     workers: int = 2
     """Processes over clips; results do not depend on it."""

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from hmg.config import LOCOMOTION_FAMILIES
 from hmg.expert import SHIPPED_STEPPING_EXPERT
 
 
@@ -55,8 +56,12 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
                           for family, clips in per_clip.groupby("family", sort=False)]
                          + [{"family": "all", **summary(per_clip)}])
     d = params.data
+    present = set(per_clip["family"])
+    noisy = str(d.quality_rollouts)  # `make locomotion` measures every family with quality_rollouts
+    if not costs and present & set(LOCOMOTION_FAMILIES):
+        noisy += f" ({d.locomotion_quality_rollouts} per locomotion behaviour)"
     caption = (f"Expert quality, scale `{params.scale}`: 10-s rollouts from each behaviour's first frame, "
-               f"1 clean and {d.quality_rollouts} with action noise σ = {d.noise} per behaviour "
+               f"1 clean and {noisy} with action noise σ = {d.noise} per behaviour "
                "(fallen: head below 1.2 m or a non-foot body on the floor). mean abs feedback is the mean "
                "|label − feed-forward|; feed-forward variation is its mean |change| from the first "
                "frame; label spread is the std of the clean label across noisy rollouts at equal t; leg/spine "
@@ -64,9 +69,9 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
                "to ±1 (where a servo cannot exert the torque that the reference's inverse dynamics asks for). "
                "Target: ≥ 95 % noisy survival overall, every family ≥ 80 %.")
     if costs:
-        caption += (" Candidates, not shipped in the dataset: experts built without resampling; CPU seconds "
-                    "to build one behaviour's expert and per 10-s rollout (targets ≤ 60 s and ≤ 0.5 s).")
-    present = set(per_clip["family"])
+        caption += (" Measured without writing a dataset (`make locomotion`): experts built without "
+                    "resampling; CPU seconds to build one behaviour's expert and per 10-s rollout (targets "
+                    "≤ 60 s and ≤ 0.5 s).")
     stepping = [f for f in SHIPPED_STEPPING_EXPERT if f in present]
     if expert == "shipped" and stepping:
         caption += " Stepping experts: " + ", ".join(
@@ -75,7 +80,7 @@ def expert_quality_table(rows: list[dict], directory: str | os.PathLike, params,
         caption += f" Stepping expert `{expert}` (hmg.expert.STEPPING_EXPERTS) on every family."
     save_table(table, directory, name, caption)
     save_table(per_clip, directory, f"{name}_per_clip", f"Expert quality per behaviour, scale `{params.scale}`"
-               + (" (candidates, not shipped)." if costs else "."))
+               + (" (measured without writing a dataset)." if costs else "."))
     return table
 
 

@@ -11,7 +11,8 @@ data:
   small_rollouts: 2       # Small: S = R = 2 per snippet
   large_rollouts: 20      # Large: S = R = 20 (10 x Small, as MoCapAct's 10/10 vs 100/100)
   noise: 0.1
-  quality_rollouts: 3
+  quality_rollouts: 3     # noisy 10-s rollouts per in-place behaviour in the expert-quality table;
+  locomotion_quality_rollouts: 8  # per stepping one 8: a family's 5 x 8 = 40 decide whether it ships
   seed: 0
   workers: 2
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).

@@ -243,7 +243,7 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     assert main(["smoke", "--runs", str(tmp_path), "--candidates", "march", "--rollouts", "1"]) == 0
     figures = tmp_path / "smoke" / "figures"
     table = (figures / "locomotion_quality.md").read_text()
-    assert "| march " in table and "build_cpu_s" in table and "not shipped" in table
+    assert "| march " in table and "build_cpu_s" in table and "without writing a dataset" in table
     per_clip = pd.read_csv(figures / "locomotion_quality_per_clip.csv")
     assert len(per_clip) == 2  # smoke: 1 training + 1 validation behaviour per family
     # A march's reference asks no leg or spine servo for more than it can exert.
