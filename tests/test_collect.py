@@ -32,7 +32,8 @@ def h5_contents(directory):
 
 def test_layout_counts_and_labels(collected):
     paths, rows = collected
-    assert len(rows) == 4
+    # Collected longest clip first, reported in the catalogue's order: training, then validation.
+    assert [r["clip"] for r in rows] == ["SYN_stand_000", "SYN_wave_000", "SYN_stand_001", "SYN_wave_001"]
     small, large = describe(paths.dataset("small")), describe(paths.dataset("large"))
     assert [c.clip_id for c in small] == [c.clip_id for c in large]
     for c in large:
