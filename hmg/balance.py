@@ -10,6 +10,7 @@ contact force by ~200 N, so the IK alone is not precise enough for a feed-forwar
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, NamedTuple
 
 import mujoco
 import numpy as np
@@ -38,6 +39,14 @@ class Footprint:
     z: float = 0.0
 
 
+class _SolePoints(NamedTuple):
+    """Per sole point (each capsule end, each toe sphere's centre): its geom, its offset along the
+    geom's axis (-half length, +half length, or 0) and the geom's radius."""
+    geom: np.ndarray
+    offset: np.ndarray
+    radius: np.ndarray
+
+
 @dataclass(frozen=True)
 class _SoftTerms:
     """The IK's soft terms on the joints it moves (`joints`, indices into the joint names): a pull
@@ -64,27 +73,24 @@ class Statics:
         self.leg_nominal = np.array([_LEG_NOMINAL.get(j[1:], 0.0) for j in LEG_JOINTS])
         self.sole_points = {side: self._sole_points(side) for side in "lr"}
 
-    def _sole_points(self, side):
-        """Per sole point (each capsule end, each toe sphere's centre): its geom, its offset along
-        the geom's axis (-half length, +half length, or 0) and the geom's radius."""
+    def _sole_points(self, side) -> _SolePoints:
         m = self.m
         capsule = mujoco.mjtGeom.mjGEOM_CAPSULE
         points = [(g, sign * m.geom_size[g, 1], m.geom_size[g, 0]) for g in self.h.sole_geoms[side]
                   for sign in ((-1.0, 1.0) if m.geom_type[g] == capsule else (0.0,))]
-        geom, offset, radius = (np.array(c) for c in zip(*points))
-        return geom, offset, radius
+        return _SolePoints(*(np.array(c) for c in zip(*points)))
 
     # -- kinematics -----------------------------------------------------------------------
     def _sole_ends(self, side: str) -> np.ndarray:
         """The centres of the sole's capsule ends and toe spheres, (n, 3), after kinematics."""
-        geom, offset, _ = self.sole_points[side]
-        axes = self.d.geom_xmat[geom][:, 2::3]  # each geom's z axis (third column)
-        return self.d.geom_xpos[geom] + offset[:, None] * axes
+        points = self.sole_points[side]
+        axes = self.d.geom_xmat[points.geom][:, 2::3]  # each geom's z axis (third column)
+        return self.d.geom_xpos[points.geom] + points.offset[:, None] * axes
 
     def sole(self, side: str) -> np.ndarray:
         """Lowest points of the sole's capsule ends and toe spheres, (n, 3), after kinematics."""
         pts = self._sole_ends(side)
-        pts[:, 2] -= self.sole_points[side][2]
+        pts[:, 2] -= self.sole_points[side].radius
         return pts
 
     def footprint(self, side: str) -> Footprint:
@@ -92,7 +98,7 @@ class Statics:
 
     def _footprint(self, pts: np.ndarray, side: str) -> Footprint:
         """The footprint of the sole points `pts` (`sole(side)`)."""
-        axis = self.d.geom_xmat[self.sole_points[side][0][0]].reshape(3, 3)[:, 2]  # along the sole
+        axis = self.d.geom_xmat[self.sole_points[side].geom[0]].reshape(3, 3)[:, 2]  # along the sole
         axis = axis if axis[0] >= 0 else -axis  # heel to toe: forward when standing
         yaw = np.arctan2(axis[1], axis[0])
         centre = pts.mean(axis=0)
@@ -109,7 +115,7 @@ class Statics:
     # -- IK -------------------------------------------------------------------------------
     def _sole_jacobian(self, side: str) -> np.ndarray:
         """d(sole points)/d(qvel), (n, 3, nv), matching `sole` point for point."""
-        m, geom = self.m, self.sole_points[side][0]
+        m, geom = self.m, self.sole_points[side].geom
         ends = self._sole_ends(side)
         jacs = np.zeros((len(geom), 3, m.nv))
         for jp, e, g in zip(jacs, ends, geom):
@@ -118,38 +124,23 @@ class Statics:
         return jacs
 
     def _ik_residual(self, q, feet, com_xy, pelvis_z, free_yaw, upright, dofs, soft_terms: _SoftTerms,
-                     roll_weight, jacobian: bool = True):
-        """Weighted residual (hard constraints x100, then soft preferences), its Jacobian over
-        `dofs` (None unless `jacobian`: a rejected trial step needs none), and the largest
-        hard-constraint error."""
+                     roll_weight) -> tuple[np.ndarray, float, Callable[[], np.ndarray]]:
+        """Weighted residual (hard constraints x100, then soft preferences), the largest hard-constraint
+        error, and a function that returns the residual's Jacobian over `dofs` while the kinematics
+        are still q's: only an accepted step needs it."""
         m, h = self.m, self.h
         self.kinematics(q)
-        rows, jac = [], []
+        rows, yaw_error = [], {}
         for side, fp in feet.items():
             pts = self.sole(side)
-            rows.append(pts[:, 2] - fp.z)
             now = self._footprint(pts, side)
-            rows.append([now.x - fp.x, now.y - fp.y])
-            if jacobian:
-                jp = self._sole_jacobian(side)
-                jac += [jp[:, 2], jp[:, :2].mean(axis=0)]
+            rows += [pts[:, 2] - fp.z, [now.x - fp.x, now.y - fp.y]]
             if not free_yaw:
-                rows.append([0.1 * np.sin(now.yaw - fp.yaw)])
-                if jacobian:
-                    jr = np.zeros((3, m.nv))
-                    mujoco.mj_jacBody(m, self.d, None, jr, h.body_names.index(f"{side}foot"))
-                    jac.append(0.1 * np.cos(now.yaw - fp.yaw) * jr[2:3])
+                yaw_error[side] = now.yaw - fp.yaw
+                rows.append([0.1 * np.sin(yaw_error[side])])
         rows.append(self.com()[:2] - com_xy)
-        if jacobian:
-            jc = np.zeros((3, m.nv))
-            mujoco.mj_jacSubtreeCom(m, self.d, jc, h.root_body)
-            jac.append(jc[:2])
         if pelvis_z is not None:
             rows.append([self.d.xpos[h.root_body, 2] - pelvis_z])
-            if jacobian:
-                jp = np.zeros((3, m.nv))
-                mujoco.mj_jacBody(m, self.d, jp, None, h.root_body)
-                jac.append(jp[2:3])
         hard = np.concatenate([np.ravel(r) for r in rows])
         # Soft: root near upright (rotation in the root's axes: x sideways, y up, z forward, so
         # z is the pelvis roll), legs near their nominal angles, freed joints near their start.
@@ -163,15 +154,30 @@ class Statics:
         outside = angles[t.bounded] - np.clip(angles[t.bounded], t.low, t.high)
         root_w = np.array([0.3, 0.3, roll_weight])
         soft = np.concatenate([root_w * rotvec, t.weight * (angles - t.nominal), t.bound_weight * outside])
-        residual = np.concatenate([100.0 * hard, soft])
-        if not jacobian:
-            return residual, None, float(np.abs(hard).max())
-        J_soft = np.zeros((len(soft), len(dofs)))
-        J_soft[0:3, 3:6] = np.diag(root_w)
-        J_soft[3:3 + len(t.joints), 6:] = np.diag(t.weight)
-        J_soft[3 + len(t.joints) + np.arange(len(t.bounded)), 6 + t.bounded] = t.bound_weight * (outside != 0.0)
-        J = np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
-        return residual, J, float(np.abs(hard).max())
+
+        def jacobian() -> np.ndarray:
+            jac = []  # row blocks in the order of `rows`
+            for side in feet:
+                jp = self._sole_jacobian(side)
+                jac += [jp[:, 2], jp[:, :2].mean(axis=0)]
+                if side in yaw_error:
+                    jr = np.zeros((3, m.nv))
+                    mujoco.mj_jacBody(m, self.d, None, jr, h.body_names.index(f"{side}foot"))
+                    jac.append(0.1 * np.cos(yaw_error[side]) * jr[2:3])
+            jc = np.zeros((3, m.nv))
+            mujoco.mj_jacSubtreeCom(m, self.d, jc, h.root_body)
+            jac.append(jc[:2])
+            if pelvis_z is not None:
+                jp = np.zeros((3, m.nv))
+                mujoco.mj_jacBody(m, self.d, jp, None, h.root_body)
+                jac.append(jp[2:3])
+            J_soft = np.zeros((len(soft), len(dofs)))
+            J_soft[0:3, 3:6] = np.diag(root_w)
+            J_soft[3:3 + len(t.joints), 6:] = np.diag(t.weight)
+            J_soft[3 + len(t.joints) + np.arange(len(t.bounded)), 6 + t.bounded] = t.bound_weight * (outside != 0.0)
+            return np.vstack([100.0 * np.vstack(jac)[:, dofs], J_soft])
+
+        return np.concatenate([100.0 * hard, soft]), float(np.abs(hard).max()), jacobian
 
     def solve(self, qpos: np.ndarray, feet: dict[str, Footprint], com_xy: np.ndarray,
               pelvis_z: float | None, upright: np.ndarray = UPRIGHT_QUAT,
@@ -214,7 +220,8 @@ class Statics:
         soft_terms = _SoftTerms(joints, nominal, weight, bounded, low, high, bound_weight)
         args = (feet, com_xy, pelvis_z, free_yaw, upright, dofs, soft_terms, roll_weight)
         q = qpos.copy()
-        r, J, err = self._ik_residual(q, *args)
+        r, err, jacobian = self._ik_residual(q, *args)
+        J = jacobian()
         damping = 1e-4
         for _ in range(iterations):
             if err < 1e-7:
@@ -226,9 +233,9 @@ class Statics:
             trial = q.copy()
             mujoco.mj_integratePos(m, trial, dq, 1.0)
             trial[h.qpos_idx[joints]] = np.clip(trial[h.qpos_idx[joints]], lo, hi)
-            r2 = self._ik_residual(trial, *args, jacobian=False)[0]
+            r2, err2, jacobian = self._ik_residual(trial, *args)
             if r2 @ r2 < r @ r:
-                q, r, J, err = trial, *self._ik_residual(trial, *args)
+                q, r, err, J = trial, r2, err2, jacobian()
                 damping = max(damping / 3.0, 1e-9)
             else:
                 damping *= 4.0

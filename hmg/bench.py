@@ -5,8 +5,8 @@
 Collection: control steps per second on one core for the full collection step (expert label, noisy
 action, 6 physics steps, the stored observation row, the tracking error), against raw `mj_step` on
 the same model from the same state, measured in the same run. Target: >= 50 % of the raw rate.
-Stepping expert: CPU seconds to build a side step's expert, stage by stage, and one knot's Riccati
-solve by doubling against scipy's QZ on the same maps. Target: <= 60 s per behaviour.
+Stepping expert: CPU seconds to build a side step's expert, and one gain knot's Riccati solve by
+doubling against scipy's QZ on the same maps. Target: <= 60 s per behaviour.
 Reading: see `hmg.bench_data`. Target: >= 20 x.
 """
 from __future__ import annotations
@@ -22,10 +22,8 @@ import numpy as np
 
 from hmg import clips as C
 from hmg.balance import Statics
-from hmg.collect import GAIN_EVERY, run_episode, track
-from hmg.expert import (SHIPPED_STEPPING_EXPERT, STEPPING_EXPERTS, LQRConfig, build_standing, feedforward,
-                        gain_schedule, linearise, solve_riccati)
-from hmg.layout import CONTROL_TIMESTEP
+from hmg.collect import run_episode, track
+from hmg.expert import LQRConfig, build_standing, knot_support, linearise, shipped_stepping_expert, solve_riccati
 from hmg.humanoid import SUBSTEPS, Humanoid
 from hmg.paths import RunPaths
 
@@ -64,44 +62,31 @@ def bench_collection(seconds: float = 10.0) -> dict:
 
 
 def bench_stepping_expert(family: str = "side_step", knots: int = 8) -> dict:
-    """CPU seconds of each stage of one stepping behaviour's expert build (as `collect.track` builds
-    it), and the Riccati solve on `knots` of its gain knots by doubling and by QZ."""
+    """CPU seconds to build one stepping behaviour's expert (`collect.track`), and the Riccati solve
+    on `knots` of its gain knots by doubling and by QZ."""
     from scipy.linalg import solve_discrete_are  # noqa: PLC0415
 
     h = Humanoid()
     statics = Statics(h)
     standing = build_standing(h)
     behaviour = C.sample_behaviour(family, 0, seed=0, duration=10.0)
-    stepping = STEPPING_EXPERTS[SHIPPED_STEPPING_EXPERT[family]]
-    plan = C.step_plan(standing, behaviour)
-    clock = [time.process_time()]
-
-    def lap() -> float:
-        clock.append(time.process_time())
-        return round(clock[-1] - clock[-2], 2)
-
-    poses = C.solve_poses(h, statics, standing, behaviour, hold_pelvis_height=stepping.hold_pelvis_height)
-    stages = {"ik_s": lap()}
-    reference = feedforward(h, statics, poses, CONTROL_TIMESTEP, stepping=True)
-    stages["feedforward_s"] = lap()
-    reference = gain_schedule(h, statics, reference, plan.left_load, GAIN_EVERY, stepping=stepping)
-    stages["gains_s"] = lap()
+    t0 = time.process_time()
+    reference = track(h, statics, standing, behaviour).expert.ref
+    build_s = time.process_time() - t0
+    stepping, left_load = shipped_stepping_expert(family), C.step_plan(standing, behaviour).left_load
     solve = {"doubling": solve_riccati, "qz": lambda a, b, q, r, s: solve_discrete_are(a, b, q, r, s=s)}
     seconds = dict.fromkeys(solve, 0.0)
     g = np.sqrt(LQRConfig().discount)
     for k in reference.knots[::max(1, len(reference.knots) // knots)][:knots]:
-        load = {"l": float(plan.left_load[k]), "r": 1.0 - float(plan.left_load[k])}
-        light = min(load, key=load.get)  # as gain_schedule linearises the knot
+        load, floating = knot_support(float(left_load[k]), stepping)
         A, B, Q, R, N = linearise(h, statics, reference.qpos[k], reference.act[k], LQRConfig(), load=load,
-                                  ctrl=reference.ctrl[k], stepping=stepping,
-                                  floating=light if load[light] < stepping.light_load else None)
+                                  ctrl=reference.ctrl[k], floating=floating, stepping=stepping)
         for name, f in solve.items():
             t0 = time.process_time()
             f(g * A, g * B, Q, R, N)
             seconds[name] += time.process_time() - t0
     return {"behaviour": behaviour.name, "frames": behaviour.n_frames, "gain_knots": len(reference.knots),
-            **stages, "build_cpu_s": round(sum(stages.values()), 2),
-            "riccati_doubling_ms": round(1000 * seconds["doubling"] / knots, 1),
+            "build_cpu_s": round(build_s, 2), "riccati_doubling_ms": round(1000 * seconds["doubling"] / knots, 1),
             "riccati_qz_ms": round(1000 * seconds["qz"] / knots, 1)}
 
 

@@ -33,8 +33,8 @@ from tqdm.auto import tqdm
 from hmg import clips as C
 from hmg.balance import Statics
 from hmg.config import FAMILIES, LOCOMOTION_FAMILIES, DataConfig, load_params
-from hmg.expert import (SHIPPED_STEPPING_EXPERT, STEPPING_EXPERTS, Reference, Standing, SteppingConfig,
-                        TrackingExpert, build_standing, fallen, feedforward, gain_schedule)
+from hmg.expert import (STEPPING_EXPERTS, Reference, Standing, SteppingConfig, TrackingExpert, build_standing,
+                        fallen, feedforward, gain_schedule, shipped_stepping_expert)
 from hmg.h5layout import DataError, write_clip_file, write_dataset_metrics
 from hmg.humanoid import Humanoid
 from hmg.layout import CONTROL_TIMESTEP, EMBEDDED_OBSERVABLES
@@ -104,7 +104,7 @@ def track(h: Humanoid, statics: Statics, standing: Standing, behaviour: C.Behavi
     if reference is None:
         plan = C.step_plan(standing, behaviour)
         if plan is not None and stepping is None:
-            stepping = STEPPING_EXPERTS[SHIPPED_STEPPING_EXPERT[behaviour.family]]
+            stepping = shipped_stepping_expert(behaviour.family)
         poses = C.solve_poses(h, statics, standing, behaviour,
                               hold_pelvis_height=plan is not None and stepping.hold_pelvis_height)
         reference = feedforward(h, statics, poses, CONTROL_TIMESTEP, stepping=plan is not None)

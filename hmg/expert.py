@@ -86,6 +86,10 @@ SHIPPED_STEPPING_EXPERT = {"march": "plain", "side_step": "force_aware", "turn":
                            "march_gesture": "plain"}
 
 
+def shipped_stepping_expert(family: str) -> SteppingConfig:
+    return STEPPING_EXPERTS[SHIPPED_STEPPING_EXPERT[family]]
+
+
 @dataclass
 class Standing:
     """The standing equilibrium and the gain linearised about it."""
@@ -319,6 +323,15 @@ def feedforward(humanoid: Humanoid, statics: Statics, qpos: np.ndarray, dt: floa
     return Reference(balanced, qvel, act, ctrl)
 
 
+def knot_support(left_load: float, stepping: SteppingConfig) -> tuple[dict[str, float], str | None]:
+    """The feet's planned shares of the weight at a gain knot, and the foot linearised as if in the
+    air (None if both carry `stepping.light_load` or more): one about to lift, or just landed, carries
+    almost nothing, and its unilateral contacts cannot pull as linearised contacts would."""
+    load = {"l": left_load, "r": 1.0 - left_load}
+    light = min(load, key=load.get)
+    return load, light if load[light] < stepping.light_load else None
+
+
 def gain_schedule(humanoid: Humanoid, statics: Statics, reference: Reference, left_load: np.ndarray,
                   every: int, cfg: LQRConfig = LQRConfig(),
                   stepping: SteppingConfig = SteppingConfig()) -> Reference:
@@ -328,11 +341,7 @@ def gain_schedule(humanoid: Humanoid, statics: Statics, reference: Reference, le
     n = len(reference.qpos)
     knots, gains = [], []
     for k in sorted(set(range(0, n, every)) | {n - 1}):
-        load = {"l": float(left_load[k]), "r": 1.0 - float(left_load[k])}
-        # A foot about to lift (or just landed) carries almost nothing: it is linearised as if in
-        # the air, since its unilateral contacts cannot pull as linearised contacts would.
-        light = min(load, key=load.get)
-        floating = light if load[light] < stepping.light_load else None
+        load, floating = knot_support(float(left_load[k]), stepping)
         try:
             gains.append(lqr_gain(humanoid, statics, reference.qpos[k], reference.act[k], cfg, load=load,
                                   ctrl=reference.ctrl[k], floating=floating, stepping=stepping))
