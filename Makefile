@@ -1,14 +1,14 @@
 # hmg: every expensive step is a file target, so nothing reruns needlessly.
 #   make                 the environment, then the default study: every figure and table (make figures)
-#   make test            the test suite (it also executes every notebook at smoke scale)
+#   make test            lint, format check and the test suite (it also executes every notebook at smoke scale)
 #   make figures SCALE=smoke|default|paper [SEEDS=0,1,2] [MOCAPACT=DIR]
 #   make help            all targets
 SCALE    ?= default
 PY       := .venv/bin/python
 RUNS     := runs/$(SCALE)
 ENV      := .venv/.installed
-# What the data depends on (the collection also fingerprints its own code and settings).
-DATA_SRC := $(addprefix hmg/,layout.py humanoid.py balance.py gait.py clips.py expert.py collect.py h5layout.py config.py)
+# What the data depends on: the code that hmg.sim.collect fingerprints (GENERATING_CODE) and the params.
+DATA_SRC := hmg/config.py $(wildcard hmg/mocapact/*.py hmg/sim/*.py)
 export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
@@ -32,12 +32,14 @@ $(ENV): environment.lock pyproject.toml
 	touch $@
 
 test: $(ENV)
+	$(PY) -m ruff check hmg tests
+	$(PY) -m ruff format --check hmg tests
 	$(PY) -m pytest
 
 # The collection resumes where a killed run stopped, and rebuilds when its parameters or code change.
 data: $(RUNS)/data/.done
 $(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(DATA_SRC)
-	$(PY) -m hmg.collect $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
+	$(PY) -m hmg data --scale $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
 	touch $@
 
 # The study, notebook by notebook (papermill, headless). Each executed notebook is a file target under
@@ -48,7 +50,7 @@ NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_metr
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200
 NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
 # The notebooks run on every module but the benchmarks and the recipe sweep.
-NB_SRC    := $(filter-out hmg/bench%.py hmg/calibrate.py,$(wildcard hmg/*.py))
+NB_SRC    := $(filter-out hmg/bench/% hmg/study/calibrate.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
 	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@
@@ -73,13 +75,13 @@ figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 # beside it the force-aware expert on every family and the plain one on the side step
 # (figures/locomotion_quality_<expert>.*).
 locomotion: $(ENV)
-	$(PY) -m hmg.collect $(SCALE) --candidates
-	$(PY) -m hmg.collect $(SCALE) --candidates --expert force_aware
-	$(PY) -m hmg.collect $(SCALE) --candidates side_step --expert plain
+	$(PY) -m hmg locomotion --scale $(SCALE)
+	$(PY) -m hmg locomotion --scale $(SCALE) --expert force_aware
+	$(PY) -m hmg locomotion --scale $(SCALE) --families side_step --expert plain
 
 # The sweep that chose the scale's training recipe (figures/calibration.*; finished runs are reused).
 calibrate: $(RUNS)/data/.done
-	$(PY) -m hmg.calibrate --scale $(SCALE)
+	$(PY) -m hmg calibrate --scale $(SCALE)
 
 # JupyterLab on the notebooks (the same kernel and package).
 lab: $(ENV)
@@ -88,8 +90,7 @@ lab: $(ENV)
 # Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading,
 # training throughput, and batched motion completion with the scale's MoCapAct-Large model.
 bench: $(NB_DIR)/03_models.ipynb
-	$(PY) -m hmg.bench --data $(RUNS)/data/large --policy $(RUNS)/models/scratch-large-s0
-	$(PY) -m hmg.bench_train $(RUNS)/data/large
+	$(PY) -m hmg bench --data $(RUNS)/data/large --policy $(RUNS)/models/scratch-large-s0
 
 # Regenerate environment.lock from requirements.in (pip-tools in a throw-away environment).
 lock:

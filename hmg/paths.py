@@ -1,4 +1,5 @@
 """Where every artefact of a scale lives: one place, so notebooks, Make and tests agree."""
+
 from __future__ import annotations
 
 import os
@@ -8,6 +9,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = ROOT / "params"
 FIGURES = ROOT / "figures"
+
+
+def expert_reference(clips_dir: str | os.PathLike, clip: str) -> Path:
+    """A behaviour's tracking reference and gains, written by the collection (`<clip>.expert.npz`)."""
+    return Path(clips_dir) / f"{clip}.expert.npz"
 
 
 @dataclass(frozen=True)

@@ -4,15 +4,22 @@ Every GPT column holds a recognisable value, code·1e5 + 1000·t + j at row t an
 float32), and every other column holds noise in (−2, −1], so a reader that picks a wrong column or
 order fails loudly.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-from hmg.h5layout import write_clip_file
-from hmg.layout import (ACT_DIM, EMBEDDED_OBSERVABLES, MOCAPACT_OBSERVABLES, OBS_DIM, gpt_columns,
-                        observable_indices)
+from hmg.mocapact.h5 import write_clip_file
+from hmg.mocapact.layout import (
+    ACT_DIM,
+    EMBEDDED_OBSERVABLES,
+    MOCAPACT_OBSERVABLES,
+    OBS_DIM,
+    gpt_columns,
+    observable_indices,
+)
 
 LAYOUTS = {"embedded": EMBEDDED_OBSERVABLES, "mocapact": MOCAPACT_OBSERVABLES}
 S = R = 2
@@ -38,17 +45,21 @@ def make_episode(rng: np.random.Generator, observables, T: int, code: int, rewar
     obs = -1.0 - rng.random((T + 1, dim), dtype=np.float32)
     obs[:, gpt_columns(observable_indices(observables))] = gpt_values(code, T)
     mean = rng.uniform(-1, 1, (T, ACT_DIM)).astype(np.float32)
-    episode = {"proprioceptive": obs, "mean_actions": mean,
-               "actions": np.clip(mean + 0.1 * rng.standard_normal(mean.shape), -1, 1).astype(np.float32),
-               "early_termination": bool(code % 2)}
+    episode = {
+        "proprioceptive": obs,
+        "mean_actions": mean,
+        "actions": np.clip(mean + 0.1 * rng.standard_normal(mean.shape), -1, 1).astype(np.float32),
+        "early_termination": bool(code % 2),
+    }
     if rewards:
         episode["rewards"] = rng.random(T, dtype=np.float32)
         episode["norm_episode_length"] = float(rng.uniform(0.2, 1.0))
     return episode
 
 
-def make_snippets(clip: str, observables, rng: np.random.Generator, first_code: int = 1,
-                  rewards: bool = True) -> dict[str, list[dict]]:
+def make_snippets(
+    clip: str, observables, rng: np.random.Generator, first_code: int = 1, rewards: bool = True
+) -> dict[str, list[dict]]:
     code, snippets = first_code, {}
     for snippet, lengths in CLIPS[clip].items():
         snippets[snippet] = []

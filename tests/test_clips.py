@@ -1,4 +1,5 @@
 """Synthetic behaviours: deterministic, planted, and real dm_control mocap clips."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -9,11 +10,11 @@ from dm_control.locomotion.mocap import loader
 from dm_control.locomotion.tasks.reference_pose import tracking, types
 from dm_control.locomotion.walkers import cmu_humanoid
 
-from hmg import clips as C
-from hmg.balance import Statics
-from hmg.expert import build_standing, feedforward
-from hmg.humanoid import Humanoid
-from hmg.layout import MOCAPACT_OBSERVABLES, MOCAPACT_PROPRIO_DIM
+from hmg.mocapact.layout import MOCAPACT_OBSERVABLES, MOCAPACT_PROPRIO_DIM, SNIPPET_MAX
+from hmg.sim import clips as C
+from hmg.sim.balance import Statics
+from hmg.sim.expert import build_reference, build_standing
+from hmg.sim.humanoid import Humanoid
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +44,7 @@ def test_snippets_follow_mocapact():
     assert C.snippet_bounds(150) == [(0, 149)]
     bounds = C.snippet_bounds(334)
     assert bounds == [(0, 210), (177, 333)]
-    assert all(e - s <= C.SNIPPET_MAX for s, e in bounds)
+    assert all(e - s <= SNIPPET_MAX for s, e in bounds)
     assert C.snippet_name("SYN_wave_003", 0, 210) == "SYN_wave_003-0-210"
 
 
@@ -88,6 +89,7 @@ def test_a_held_pelvis_keeps_the_narrow_stance_posture_where_a_free_one_straight
     h, statics, standing = rig
     knees = [h.qpos_idx[h.joint_names.index(f"{s}tibiarx")] for s in "lr"]
     spine = [h.qpos_idx[h.joint_names.index(j)] for j in C.SPINE_ROLL]
+
     def centre(feet):
         return 0.5 * np.array([feet["l"].x + feet["r"].x, feet["l"].y + feet["r"].y])
 
@@ -116,16 +118,22 @@ def test_ik_refuses_a_preference_on_a_joint_it_does_not_move(rig):
 def test_mocap_file_loads_in_dm_control_tracking(rig, tmp_path):
     h, statics, standing = rig
     b = C.sample_behaviour("wave", 0, seed=0, duration=2.0)
-    ref = feedforward(h, statics, C.solve_poses(h, statics, standing, b), 0.03)
+    ref = build_reference(h, statics, C.solve_poses(h, statics, standing, b), 0.03)
     path = tmp_path / "mocap.h5"
     C.write_mocap_file(path, {b.name: C.mocap_features(h, ref.qpos, ref.qvel)})
     trajectory = loader.HDF5TrajectoryLoader(str(path)).get_trajectory(b.name)
     assert trajectory.num_steps == b.n_frames
 
     task = tracking.MultiClipMocapTracking(
-        walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(), ref_path=str(path),
-        ref_steps=(1, 2, 3, 4, 5), dataset=types.ClipCollection(ids=(b.name,)), min_steps=10,
-        reward_type="comic", always_init_at_clip_start=True)
+        walker=cmu_humanoid.CMUHumanoidPositionControlledV2020,
+        arena=floors.Floor(),
+        ref_path=str(path),
+        ref_steps=(1, 2, 3, 4, 5),
+        dataset=types.ClipCollection(ids=(b.name,)),
+        min_steps=10,
+        reward_type="comic",
+        always_init_at_clip_start=True,
+    )
     for name, obs in task._walker.observables.as_dict().items():  # MoCapAct's `enable_all_proprios`
         obs.enabled = not any(s in name for s in ("prev_action", "camera"))
     env = composer.Environment(task, random_state=0, strip_singleton_obs_buffer_dim=True)

@@ -1,4 +1,5 @@
 """A tiny real collection through the real entry point: layout, labels, determinism, resume."""
+
 import json
 import subprocess
 import sys
@@ -6,13 +7,13 @@ import sys
 import h5py
 import numpy as np
 import pytest
-
-from hmg import collect
-from hmg.config import DataConfig
-from hmg.data import describe, read_episode, read_split
-from hmg.paths import RunPaths
-
 from conftest import TINY
+
+from hmg.config import DataConfig
+from hmg.mocapact.dataset import describe, read_episode, read_split
+from hmg.mocapact.layout import REF_LOOKAHEAD
+from hmg.paths import RunPaths
+from hmg.sim import collect
 
 CFG = DataConfig(**TINY)
 
@@ -26,7 +27,9 @@ def h5_contents(directory):
     out = {}
     for path in sorted(directory.glob("*.hdf5")):
         with h5py.File(path, "r") as f:
-            f.visititems(lambda k, v: out.__setitem__(f"{path.name}/{k}", v[()]) if isinstance(v, h5py.Dataset) else None)
+            f.visititems(
+                lambda k, v: out.__setitem__(f"{path.name}/{k}", v[()]) if isinstance(v, h5py.Dataset) else None
+            )
     return out
 
 
@@ -45,7 +48,7 @@ def test_layout_counts_and_labels(collected):
     obs, labels = read_episode(clip.path, snippet.name, 0)
     T = snippet.lengths[0]
     assert obs.shape == (T + 1, 206) and labels.shape == (T, 56)
-    assert T == snippet.end - snippet.start - collect.REF_LOOKAHEAD  # a start-rollout runs to the end
+    assert T == snippet.end - snippet.start - REF_LOOKAHEAD  # a start-rollout runs to the end
     with h5py.File(clip.path, "r") as f:
         executed = f[f"{snippet.name}/0/actions"][()]
     noise = (executed - labels)[np.abs(executed) < 0.999]
@@ -59,8 +62,12 @@ def test_layout_counts_and_labels(collected):
 
 def test_inspect_agrees_with_what_was_written(collected):
     paths, _ = collected
-    out = subprocess.run([sys.executable, "-m", "hmg.data", "inspect", str(paths.dataset("large")), "--json"],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "hmg", "inspect", str(paths.dataset("large")), "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     info = json.loads(out.stdout)
     infos = describe(paths.dataset("large"))
     lengths = [T for c in infos for s in c.snippets for T in s.lengths]
@@ -106,12 +113,29 @@ def test_changed_parameters_rebuild(collected, tmp_path):
 
 
 def test_paper_scale_needs_the_real_data(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "hmg.collect", "paper", "--runs", str(tmp_path)],
-                         capture_output=True, text=True)
-    assert out.returncode != 0 and "--mocapact-dir" in out.stderr
-    out = subprocess.run([sys.executable, "-m", "hmg.collect", "paper", "--runs", str(tmp_path),
-                          "--mocapact-dir", str(tmp_path / "nowhere")], capture_output=True, text=True)
-    assert out.returncode != 0 and "nowhere" in out.stderr
+    out = subprocess.run(
+        [sys.executable, "-m", "hmg", "data", "--scale", "paper", "--runs", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "--mocapact-dir" in out.stderr
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hmg",
+            "data",
+            "--scale",
+            "paper",
+            "--runs",
+            str(tmp_path),
+            "--mocapact-dir",
+            str(tmp_path / "nowhere"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "nowhere" in out.stderr
 
 
 def test_linking_other_mocapact_files_discards_what_was_made_from_the_old_ones(tmp_path):

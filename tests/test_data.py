@@ -1,4 +1,5 @@
 """Reading MoCapAct-layout directories: episodes, description, splits, windows, cache, stats, bad input."""
+
 from __future__ import annotations
 
 import json
@@ -11,14 +12,25 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from h5_fixtures import CLIPS, S, TRANSITIONS, WEIGHTS, WINDOWS, WINDOWS_HALF, WINDOWS_QUARTER, gpt_values, write_dataset
+from h5_fixtures import (
+    CLIPS,
+    TRANSITIONS,
+    WEIGHTS,
+    WINDOWS,
+    WINDOWS_HALF,
+    WINDOWS_QUARTER,
+    S,
+    gpt_values,
+    write_dataset,
+)
 
-from hmg import h5layout
-from hmg.bench_data import bench_reading
-from hmg.data import (DataError, SnippetInfo, WindowDataset, build_cache, describe, main, normalisation_stats,
-                      read_episode, read_split)
-from hmg.h5layout import write_dataset_metrics
-from hmg.layout import CONTEXT
+from hmg.__main__ import main
+from hmg.bench.data import bench_reading
+from hmg.mocapact import h5 as h5layout
+from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats
+from hmg.mocapact.dataset import DataError, SnippetInfo, describe, read_episode, read_split
+from hmg.mocapact.h5 import write_dataset_metrics
+from hmg.mocapact.layout import CONTEXT
 
 WAVE = "SYN_wave_003"
 SNIP = "SYN_wave_003-0-60"
@@ -58,8 +70,16 @@ def test_inspect_json_agrees_with_what_was_written(dataset, copy, capsys):
     out = capsys.readouterr().out
     assert len(out.splitlines()) == 1
     width = 237 if dataset[0].name.startswith("embedded") else 2868
-    assert json.loads(out) == {"clips": 2, "snippets": 3, "episodes": 12, "transitions": TRANSITIONS,
-                               "windows": WINDOWS, "obs_dim": 206, "act_dim": 56, "proprio_dims": [width]}
+    assert json.loads(out) == {
+        "clips": 2,
+        "snippets": 3,
+        "episodes": 12,
+        "transitions": TRANSITIONS,
+        "windows": WINDOWS,
+        "obs_dim": 206,
+        "act_dim": 56,
+        "proprio_dims": [width],
+    }
     assert main(["inspect", str(directory)]) == 0
     assert "2 clips, 3 snippets, 12 episodes, 366 transitions, 69 windows" in capsys.readouterr().out
 
@@ -95,17 +115,22 @@ def test_cache_windows_equal_direct_hdf5_reads(dataset, tmp_path):
     cache = build_cache(directory, tmp_path, progress=False)
     actions, next_obs = WindowDataset(cache), WindowDataset(cache, target="next_obs")
     assert len(actions) == actions.n_windows == WINDOWS
-    episodes = {key: read_episode(directory / f"{key[0]}.hdf5", key[1], key[2])
-                for key in sorted(written, key=lambda k: k[0])}  # clips sorted by id, as the cache has them
-    expected = [(obs[s:s + CONTEXT], act[s:s + CONTEXT], obs[s + 1:s + CONTEXT + 1])
-                for (obs, act) in episodes.values() for s in range(len(act) - CONTEXT + 1)]
+    episodes = {
+        key: read_episode(directory / f"{key[0]}.hdf5", key[1], key[2]) for key in sorted(written, key=lambda k: k[0])
+    }  # clips sorted by id, as the cache has them
+    expected = [
+        (obs[s : s + CONTEXT], act[s : s + CONTEXT], obs[s + 1 : s + CONTEXT + 1])
+        for (obs, act) in episodes.values()
+        for s in range(len(act) - CONTEXT + 1)
+    ]
     assert len(expected) == WINDOWS
     index, meta = actions.index, actions.meta
     episode = index["window_episode"]
     snippet = index["episode_snippet"][episode]
-    assert [(meta["clips"][index["snippet_clip"][n]], meta["snippets"][n], int(i), int(s))
-            for n, i, s in zip(snippet, index["episode_number"][episode], index["window_start"])] == \
-        [(clip, snip, i, s) for (clip, snip, i), (_, act) in episodes.items() for s in range(len(act) - CONTEXT + 1)]
+    assert [
+        (meta["clips"][index["snippet_clip"][n]], meta["snippets"][n], int(i), int(s))
+        for n, i, s in zip(snippet, index["episode_number"][episode], index["window_start"])
+    ] == [(clip, snip, i, s) for (clip, snip, i), (_, act) in episodes.items() for s in range(len(act) - CONTEXT + 1)]
     for i, (obs, act, nxt) in enumerate(expected):
         np.testing.assert_array_equal(actions[i][0], obs)
         np.testing.assert_array_equal(actions[i][1], act)
@@ -165,8 +190,9 @@ def test_normalisation_stats_from_metrics_and_from_the_cache(dataset, tmp_path):
     with pytest.raises(DataError, match="dataset_metrics.npz: file does not exist and no cache"):
         normalisation_stats(bare)
     cached_mean, cached_var = normalisation_stats(bare, build_cache(bare, tmp_path / "cache", progress=False))
-    wave = np.concatenate([gpt_values(ep["code"], len(ep["mean_actions"]))
-                           for (clip, _, _), ep in written.items() if clip == WAVE]).astype(np.float64)
+    wave = np.concatenate(
+        [gpt_values(ep["code"], len(ep["mean_actions"])) for (clip, _, _), ep in written.items() if clip == WAVE]
+    ).astype(np.float64)
     np.testing.assert_allclose(cached_mean, wave.mean(0), rtol=1e-6)
     np.testing.assert_allclose(cached_var, wave.var(0), rtol=1e-5)
 
@@ -186,8 +212,9 @@ def test_splits(copy, tmp_path):
     (elsewhere / "val_clips.txt").write_text(f"{WAVE}\nCMU_143_40")
     with pytest.raises(DataError) as error:
         read_split(copy, "val", elsewhere)
-    assert str(error.value) == (f"{elsewhere / 'val_clips.txt'}: names clip 'CMU_143_40', "
-                                f"but {copy / 'CMU_143_40'}.hdf5 does not exist")
+    assert str(error.value) == (
+        f"{elsewhere / 'val_clips.txt'}: names clip 'CMU_143_40', but {copy / 'CMU_143_40'}.hdf5 does not exist"
+    )
     (elsewhere / "val_clips.txt").write_text(f"{WAVE}\n{WAVE}\n")
     with pytest.raises(DataError, match="expected distinct clip ids"):
         read_split(copy, "val", elsewhere)
@@ -222,7 +249,7 @@ def test_missing_file(copy):
 def test_truncated_and_corrupt_files(copy, damage):
     path = copy / f"{WAVE}.hdf5"
     content = path.read_bytes()
-    path.write_bytes(content[:len(content) // 2] if damage == "truncated" else np.random.default_rng(0).bytes(8192))
+    path.write_bytes(content[: len(content) // 2] if damage == "truncated" else np.random.default_rng(0).bytes(8192))
     _fails(copy, f"{path}: cannot be opened as HDF5 (truncated or corrupt?)")
     with pytest.raises(DataError, match="truncated or corrupt"):
         read_episode(path, SNIP, 0)
@@ -282,13 +309,19 @@ def test_empty_directory_and_cli_errors(tmp_path, capsys):
         describe(tmp_path)
     (tmp_path / "SYN_wave_003.hdf5.tmp").write_bytes(b"half")
     assert main(["inspect", str(tmp_path), "--json"]) == 2
-    assert capsys.readouterr().err == (f"error: {tmp_path}: no *.hdf5 clip files, "
-                                       f"expected MoCapAct rollout files <clip_id>.hdf5\n")
-    run = subprocess.run([sys.executable, "-m", "hmg.data", "inspect", str(tmp_path / "absent")],
-                         capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    assert capsys.readouterr().err == (
+        f"error: {tmp_path}: no *.hdf5 clip files, expected MoCapAct rollout files <clip_id>.hdf5\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-m", "hmg", "inspect", str(tmp_path / "absent")],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).parents[1],
+    )
     assert run.returncode == 2 and run.stdout == "" and "Traceback" not in run.stderr
-    assert run.stderr == (f"error: {tmp_path / 'absent'}: directory does not exist, "
-                          f"expected MoCapAct rollout files <clip_id>.hdf5\n")
+    assert run.stderr == (
+        f"error: {tmp_path / 'absent'}: directory does not exist, expected MoCapAct rollout files <clip_id>.hdf5\n"
+    )
 
 
 def test_bench_reading_reports_rates(dataset, tmp_path):

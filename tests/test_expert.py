@@ -1,15 +1,28 @@
 """The standing equilibrium and the closed-loop expert: it balances because of its feedback."""
+
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from hmg import expert
-from hmg.balance import Statics
-from hmg.expert import (STEPPING_EXPERTS, LQRConfig, Reference, SteppingConfig, TrackingExpert, build_standing,
-                        fallen, foot_load_jacobian, foot_loads, linearise, lqr_gain, solve_riccati)
-from hmg.humanoid import Humanoid
+from hmg.sim import expert
+from hmg.sim.balance import Statics
+from hmg.sim.expert import (
+    STEPPING_EXPERTS,
+    LQRConfig,
+    Reference,
+    SteppingConfig,
+    TrackingExpert,
+    build_standing,
+    fallen,
+    foot_load_jacobian,
+    foot_loads,
+    linearise,
+    lqr_gain,
+    solve_riccati,
+)
+from hmg.sim.humanoid import Humanoid
 
 
 @pytest.fixture(scope="module")
@@ -19,8 +32,12 @@ def rig(tmp_path_factory):
 
 
 def standing_reference(h, standing, n):
-    return Reference(np.tile(standing.qpos, (n, 1)), np.zeros((n, h.model.nv)),
-                     np.tile(standing.ctrl, (n, 1)), np.tile(standing.ctrl, (n, 1)))
+    return Reference(
+        np.tile(standing.qpos, (n, 1)),
+        np.zeros((n, h.model.nv)),
+        np.tile(standing.ctrl, (n, 1)),
+        np.tile(standing.ctrl, (n, 1)),
+    )
 
 
 def test_equilibrium_is_flat_footed_and_carried_by_the_contacts(rig):
@@ -90,8 +107,16 @@ def test_relative_swing_foot_cost_leaves_a_rigidly_displaced_body_alone(rig):
     cost = {}
     for relative in (False, True):
         stepping = SteppingConfig(swing_foot_relative=relative)
-        _, _, Q, _, _ = linearise(h, statics, standing.qpos, standing.ctrl, LQRConfig(),
-                                  load={"l": 1.0, "r": 0.0}, floating="r", stepping=stepping)
+        _, _, Q, _, _ = linearise(
+            h,
+            statics,
+            standing.qpos,
+            standing.ctrl,
+            LQRConfig(),
+            load={"l": 1.0, "r": 0.0},
+            floating="r",
+            stepping=stepping,
+        )
         cost[relative] = shift @ Q @ shift
     assert cost[False] == pytest.approx(SteppingConfig().swing_foot_weight * 1e-4, rel=1e-3)
     assert abs(cost[True]) < 1e-6 * cost[False]
@@ -109,13 +134,22 @@ def test_force_aware_gain_penalises_the_foot_loads_and_still_solves_its_riccati_
     assert np.linalg.norm(gain - plain) > 0.1 * np.linalg.norm(plain)
     unweighted = replace(aware, contact_force_weight=0.0, swing_foot_relative=False)
     np.testing.assert_array_equal(
-        lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=unweighted, **kwargs), plain)
+        lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=unweighted, **kwargs), plain
+    )
 
 
 def test_riccati_by_doubling_matches_scipys_qz_and_refuses_an_unstabilisable_system(rig, monkeypatch):
     h, statics, standing = rig
-    A, B, Q, R, N = linearise(h, statics, standing.qpos, standing.ctrl, LQRConfig(), load={"l": 0.5, "r": 0.5},
-                              ctrl=standing.ctrl, stepping=STEPPING_EXPERTS["force_aware"])
+    A, B, Q, R, N = linearise(
+        h,
+        statics,
+        standing.qpos,
+        standing.ctrl,
+        LQRConfig(),
+        load={"l": 0.5, "r": 0.5},
+        ctrl=standing.ctrl,
+        stepping=STEPPING_EXPERTS["force_aware"],
+    )
     g = np.sqrt(LQRConfig().discount)
     P_qz = solve_discrete_are(g * A, g * B, Q, R, s=N)
     with monkeypatch.context() as m:  # doubling alone: the QZ fallback would fail loudly

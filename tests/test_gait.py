@@ -1,18 +1,19 @@
 """Footstep plans and the stepping expert: what the plan promises, and how far the expert gets."""
+
 import mujoco
 import numpy as np
 import pandas as pd
 import pytest
 
-from hmg import clips as C
-from hmg import gait
-from hmg.balance import Footprint, Statics
-from hmg.collect import track
 from hmg.config import LOCOMOTION_FAMILIES, load_params
-from hmg.expert import SHIPPED_STEPPING_EXPERT, STEPPING_EXPERTS, Reference, build_standing, fallen
-from hmg.humanoid import Humanoid, is_leg_or_spine
-from hmg.layout import CONTROL_TIMESTEP
+from hmg.mocapact.layout import CONTROL_TIMESTEP
 from hmg.paths import FIGURES
+from hmg.sim import clips as C
+from hmg.sim import gait
+from hmg.sim.balance import Footprint, Statics
+from hmg.sim.expert import SHIPPED_STEPPING_EXPERT, STEPPING_EXPERTS, Reference, build_standing, fallen
+from hmg.sim.humanoid import Humanoid, is_leg_or_spine
+from hmg.sim.tracking import track
 
 STAND = {"l": Footprint(0.0, 0.1, 0.05), "r": Footprint(0.0, -0.1, -0.2)}
 TIMING = gait.Timing()
@@ -31,18 +32,19 @@ def test_march_plan_lifts_each_foot_in_turn_over_the_other():
     plan = make_plan((("l", 0.0, 0.1, 0.05), ("r", 0.0, -0.1, -0.2)))
     for side, stance_load in (("l", 0.0), ("r", 1.0)):
         up = airborne(plan, side)
-        assert up.sum() * CONTROL_TIMESTEP >= 0.3                # off the floor for at least 0.3 s
+        assert up.sum() * CONTROL_TIMESTEP >= 0.3  # off the floor for at least 0.3 s
         assert plan.feet[side][:, 3].max() == pytest.approx(TIMING.lift, abs=1e-3)
-        assert np.all(plan.left_load[up] == stance_load)         # the other foot carries all of it
+        assert np.all(plan.left_load[up] == stance_load)  # the other foot carries all of it
         stance = "r" if side == "l" else "l"
         heading = np.array([np.cos(STAND[stance].yaw), np.sin(STAND[stance].yaw)])
         toward_other = np.array([heading[1], -heading[0]]) * (1.0 if stance == "l" else -1.0)
-        target = (np.array([STAND[stance].x, STAND[stance].y]) + gait.COM_AHEAD * heading
-                  + gait.COM_INWARD * toward_other)
+        target = (
+            np.array([STAND[stance].x, STAND[stance].y]) + gait.COM_AHEAD * heading + gait.COM_INWARD * toward_other
+        )
         np.testing.assert_allclose(plan.com[up], np.tile(target, (up.sum(), 1)), atol=1e-9)
     assert not (airborne(plan, "l") & airborne(plan, "r")).any()
     np.testing.assert_allclose(plan.com[-1], [0.0, 0.0], atol=1e-9)  # back between the feet
-    for side in "lr":                                                 # landed where it stood
+    for side in "lr":  # landed where it stood
         np.testing.assert_allclose(plan.feet[side][-1], [STAND[side].x, STAND[side].y, STAND[side].yaw, 0.0])
 
 
@@ -100,7 +102,7 @@ def test_single_support_pose_is_flat_footed_with_the_centre_of_mass_on_target(ma
     stance = "r" if swing == "l" else "l"
     k = int(np.flatnonzero(plan.feet[swing][:, 3] >= TIMING.lift - 1e-9)[0]) // C.KEYFRAME_EVERY * C.KEYFRAME_EVERY
     statics.kinematics(poses[k])
-    assert np.abs(statics.sole(stance)[:, 2]).max() < 1e-4                 # all 7 points on the floor
+    assert np.abs(statics.sole(stance)[:, 2]).max() < 1e-4  # all 7 points on the floor
     assert np.abs(statics.sole(swing)[:, 2] - plan.feet[swing][k, 3]).max() < 1e-4  # lifted flat
     np.testing.assert_allclose(statics.com()[:2], plan.com[k], atol=1e-4)
 
@@ -115,9 +117,16 @@ def clean_rollout(h, tracked):
     for k in range(tracked.behaviour.n_frames - 1):
         h.step(d, tracked.expert.label(d, k))
         assert not fallen(h, d), f"{tracked.behaviour.name} fell at {k * CONTROL_TIMESTEP:.2f} s"
-        pairs = list(zip(d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]))
-        touching.append([any((a in h.sole_geoms[s] and b in h.floor_geoms) or (b in h.sole_geoms[s] and a in h.floor_geoms)
-                             for a, b in pairs) for s in "lr"])
+        pairs = list(zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]))
+        touching.append(
+            [
+                any(
+                    (a in h.sole_geoms[s] and b in h.floor_geoms) or (b in h.sole_geoms[s] and a in h.floor_geoms)
+                    for a, b in pairs
+                )
+                for s in "lr"
+            ]
+        )
         forward = d.xmat[h.root_body].reshape(3, 3)[:, 2]  # the pelvis's z axis points forward
         heading.append(np.arctan2(forward[1], forward[0]))
         feet.append(d.xpos[foot_bodies, :2].copy())
@@ -141,8 +150,8 @@ def test_march_lifts_each_foot_clear_and_lands_it_while_the_expert_stays_up(marc
     assert touching[:30].all()  # both feet planted before the first step
     for i, side in enumerate("lr"):
         airborne, landed = longest_run(~touching[:, i])
-        assert airborne * CONTROL_TIMESTEP >= 0.3, side           # off the floor for 0.3 s
-        assert touching[landed:landed + 17, i].all(), side        # then down again for 0.5 s
+        assert airborne * CONTROL_TIMESTEP >= 0.3, side  # off the floor for 0.3 s
+        assert touching[landed : landed + 17, i].all(), side  # then down again for 0.5 s
     # ... where it stood: the swing foot is tracked, not used as a counterweight (5-11 cm off then)
     statics.kinematics(tracked.expert.ref.qpos[-1])
     planned = [statics.d.xpos[h.body_names.index(f"{s}foot"), :2] for s in "lr"]
@@ -184,7 +193,9 @@ def test_side_step_sets_the_foot_out_by_the_planned_width_and_back_on_a_held_pel
     side, _, width, _ = behaviour.steps[0]
     i = "lr".index(side)
     plan = C.step_plan(standing, behaviour)
-    out = np.flatnonzero(np.isclose(plan.feet[side][:, 1], standing.feet[side].y + width) & (plan.feet[side][:, 3] == 0))
+    out = np.flatnonzero(
+        np.isclose(plan.feet[side][:, 1], standing.feet[side].y + width) & (plan.feet[side][:, 3] == 0)
+    )
     k = out[len(out) // 2]  # mid-way through the stance on the foot set out
     assert touching[k, i] and abs(feet[k, i, 1] - feet[0, i, 1] - width) < 0.2 * abs(width)
     assert abs(feet[-1, i, 1] - feet[0, i, 1]) < 0.2 * abs(width)  # and back where it stood
@@ -228,19 +239,19 @@ def test_stepping_reference_keeps_its_gains_through_a_file(march, tmp_path):
     nv = h.model.nv
     error = np.zeros(2 * nv + h.model.na)
     mujoco.mj_differentiatePos(h.model, error[:nv], 1.0, ref.qpos[k], d1.qpos)
-    error[nv:2 * nv], error[2 * nv:] = d1.qvel - ref.qvel[k], d1.act - ref.act[k]
+    error[nv : 2 * nv], error[2 * nv :] = d1.qvel - ref.qvel[k], d1.act - ref.act[k]
     gain = (1.0 - w) * ref.gains[i].astype(np.float64) + w * ref.gains[i + 1].astype(np.float64)
     assert 0.0 < w < 1.0 and np.abs(gain @ error).max() > 1e-3
     np.testing.assert_allclose(tracked.expert.label(d1, k), np.clip(ref.ctrl[k] - gain @ error, -1.0, 1.0), atol=1e-9)
 
 
 def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path, capsys):
-    from hmg.collect import main
+    from hmg.__main__ import main
 
-    with pytest.raises(SystemExit):
-        main(["smoke", "--runs", str(tmp_path), "--candidates", "moonwalk"])
+    measure = ["locomotion", "--scale", "smoke", "--runs", str(tmp_path), "--rollouts", "1", "--families"]
+    assert main([*measure, "moonwalk"]) == 2
     assert "unknown ['moonwalk']" in capsys.readouterr().err
-    assert main(["smoke", "--runs", str(tmp_path), "--candidates", "march", "--rollouts", "1"]) == 0
+    assert main([*measure, "march"]) == 0
     figures = tmp_path / "smoke" / "figures"
     table = (figures / "locomotion_quality.md").read_text()
     assert "| march " in table and "build_cpu_s" in table and "without writing a dataset" in table
@@ -249,8 +260,7 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     # A march's reference asks no leg or spine servo for more than it can exert.
     assert (per_clip["leg_spine_feedforward_at_limit"] == 0.0).all()
     # The measured variant goes to its own table, named in its caption.
-    assert main(["smoke", "--runs", str(tmp_path), "--candidates", "march", "--rollouts", "1",
-                 "--expert", "force_aware"]) == 0
+    assert main([*measure, "march", "--expert", "force_aware"]) == 0
     assert "Stepping expert `force_aware`" in (figures / "locomotion_quality_force_aware.md").read_text()
     assert "force_aware" not in (figures / "locomotion_quality.md").read_text()
     assert not (tmp_path / "smoke" / "data").exists()

@@ -1,10 +1,11 @@
 """The fast observable path agrees with dm_control's own observables and stepping."""
+
 import mujoco
 import numpy as np
 import pytest
 
-from hmg.humanoid import Humanoid
-from hmg.layout import ACT_DIM, EMBEDDED_OBSERVABLES, GPT_OBSERVABLES, OBS_DIM
+from hmg.mocapact.layout import ACT_DIM, EMBEDDED_OBSERVABLES, GPT_OBSERVABLES, OBS_DIM
+from hmg.sim.humanoid import Humanoid
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +60,9 @@ def test_stepping_matches_composer_environment(humanoid):
         humanoid.step(d, action)
         np.testing.assert_array_equal(d.qpos, composer_data.qpos)
         for name, _ in GPT_OBSERVABLES:
-            np.testing.assert_allclose(humanoid.observables(d)[name],
-                                       np.ravel(timestep.observation["walker/" + name]), atol=1e-6,
-                                       err_msg=name)
+            np.testing.assert_allclose(
+                humanoid.observables(d)[name], np.ravel(timestep.observation["walker/" + name]), atol=1e-6, err_msg=name
+            )
 
 
 def test_fall_detection(humanoid):
@@ -82,16 +83,18 @@ def test_leg_and_spine_masks_pick_the_heavy_chain(humanoid):
 def test_model_with_a_foot_lifted_leaves_the_model_untouched(humanoid):
     """Standing on the floor, the lifted foot's sole has no contact in the copy and all of them
     in the humanoid's own model, which the copy does not change."""
-    from hmg.balance import Statics
-    from hmg.expert import standing_equilibrium
+    from hmg.sim.balance import Statics
+    from hmg.sim.expert import standing_equilibrium
 
     qpos, _, _ = standing_equilibrium(humanoid, Statics(humanoid))
 
     def sole_contacts(model, side):
         d = mujoco.MjData(model)
         humanoid.set_state(d, qpos, model=model)
-        return sum(int(c.geom1 in humanoid.sole_geoms[side] or c.geom2 in humanoid.sole_geoms[side])
-                   for c in d.contact[:d.ncon])
+        return sum(
+            int(c.geom1 in humanoid.sole_geoms[side] or c.geom2 in humanoid.sole_geoms[side])
+            for c in d.contact[: d.ncon]
+        )
 
     lifted = humanoid.model_with_foot_lifted("l")
     assert lifted is humanoid.model_with_foot_lifted("l")  # made once

@@ -1,10 +1,11 @@
 """Metrics against closed forms and hand-made arrays."""
+
 import numpy as np
 import pytest
 import torch
 
-from hmg import metrics as M
-from hmg.model import GPT, preset
+from hmg.evaluate import metrics as M
+from hmg.learn.model import GPT, preset
 
 
 def test_frechet_distance_closed_forms():

@@ -1,12 +1,13 @@
 """MoCapAct's GPT: its parameter count, its maths, heads and freezing."""
+
 import subprocess
 import sys
 
 import pytest
 import torch
 
-from hmg.bench_train import explicit_attention
-from hmg.model import GPT, PRESETS, preset
+from hmg.bench.train import explicit_attention
+from hmg.learn.model import GPT, PRESETS, preset
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -19,8 +20,12 @@ def test_parameter_count_matches_mocapacts_formula(name, head):
 
 
 def test_paper_preset_prints_mocapacts_count():
-    out = subprocess.run([sys.executable, "-m", "hmg.model", "--preset", "paper", "--head", "action"],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "hmg", "model", "--preset", "paper", "--head", "action"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.strip() == "parameters: 56931072"
 
 
@@ -64,8 +69,11 @@ def test_head_swap_keeps_the_trunk_and_freezing():
     model.freeze("trunk")
     assert [n for n, p in model.named_parameters() if p.requires_grad] == ["head.weight"]
     model.freeze("all-but-last-1")
-    trainable = {n.split(".")[0] + "." + n.split(".")[1] if n.startswith("blocks") else n.split(".")[0]
-                 for n, p in model.named_parameters() if p.requires_grad}
+    trainable = {
+        n.split(".")[0] + "." + n.split(".")[1] if n.startswith("blocks") else n.split(".")[0]
+        for n, p in model.named_parameters()
+        if p.requires_grad
+    }
     assert trainable == {"blocks.1", "ln_f", "head"}
     with pytest.raises(ValueError, match="freeze"):
         model.freeze("some")

@@ -1,5 +1,6 @@
 """The notebooks: one literal `parameters` cell, kernel python3, no stored outputs, and every one of them
 executed at smoke scale through papermill, in order, as `make figures SCALE=smoke` runs them."""
+
 import ast
 import json
 from pathlib import Path
@@ -21,8 +22,15 @@ def parameters_cell(path):
 
 
 def test_notebook_hygiene():
-    assert [p.stem for p in NOTEBOOKS] == ["01_data", "02_pretrain", "03_models", "04_dataset_size",
-                                           "05_durability", "06_metrics", "07_qualitative"]
+    assert [p.stem for p in NOTEBOOKS] == [
+        "01_data",
+        "02_pretrain",
+        "03_models",
+        "04_dataset_size",
+        "05_durability",
+        "06_metrics",
+        "07_qualitative",
+    ]
     for path in NOTEBOOKS:
         nb = json.loads(path.read_text())
         assert nb["metadata"]["kernelspec"]["name"] == "python3", path.name
@@ -47,29 +55,73 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     for path in NOTEBOOKS:
         out = tmp_path / "executed" / path.name
         out.parent.mkdir(exist_ok=True)
-        papermill.execute_notebook(str(path), str(out), kernel_name="python3", progress_bar=False,
-                                   parameters={"scale": "smoke", "runs": str(runs), "progress": False},
-                                   execution_timeout=600)
+        papermill.execute_notebook(
+            str(path),
+            str(out),
+            kernel_name="python3",
+            progress_bar=False,
+            parameters={"scale": "smoke", "runs": str(runs), "progress": False},
+            execution_timeout=600,
+        )
     figures = runs / "smoke" / "figures"
-    for name in ("expert_quality.md", "humanoid.png", "models.md", "learning_curves.png", "dataset_size.png",
-                 "episode_lengths_val.png", "durability_train.md", "prediction_scores_val.tex",
-                 "qualitative_wave.png", "videos/wave-HMG.mp4", "stress_push.png", "stress_long.md",
-                 "continuation_val.md", "REPORT.md"):
+    for name in (
+        "expert_quality.md",
+        "humanoid.png",
+        "models.md",
+        "learning_curves.png",
+        "dataset_size.png",
+        "episode_lengths_val.png",
+        "durability_train.md",
+        "prediction_scores_val.tex",
+        "qualitative_wave.png",
+        "videos/wave-HMG.mp4",
+        "stress_push.png",
+        "stress_long.md",
+        "continuation_val.md",
+        "REPORT.md",
+    ):
         assert (figures / name).exists(), name
     report = (figures / "REPORT.md").read_text()
     for section in ("## The paper's protocol", "## The stress protocol", "## Continuation", "## The paper's claims"):
         assert section in report, section
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
-        papermill.execute_notebook(str(NOTEBOOKS[0]), str(tmp_path / "bad.ipynb"), kernel_name="python3",
-                                   progress_bar=False, parameters={"scale": "nonsense", "runs": str(runs)})
+        papermill.execute_notebook(
+            str(NOTEBOOKS[0]),
+            str(tmp_path / "bad.ipynb"),
+            kernel_name="python3",
+            progress_bar=False,
+            parameters={"scale": "nonsense", "runs": str(runs)},
+        )
 
 
-def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
-    """The notebook rule's prerequisites in Make's database: the study's modules, not the benchmarks."""
+def _make_rule(target: str) -> set[str]:
+    """The prerequisites of a rule in Make's database."""
     import subprocess
 
     db = subprocess.run(["make", "-p", "-n", "-C", str(ROOT), "help"], capture_output=True, text=True).stdout
-    rule = next(line for line in db.splitlines() if line.startswith("runs/default/notebooks/%.ipynb:"))
-    needs = set(rule.split("|")[0].split(":", 1)[1].split())
-    assert {"notebooks/%.ipynb", "params/default.yaml", "hmg/study.py", "hmg/rollout.py", "hmg/collect.py"} <= needs
-    assert not needs & {"hmg/bench.py", "hmg/bench_train.py", "hmg/bench_data.py", "hmg/calibrate.py"}
+    rule = next(line for line in db.splitlines() if line.startswith(f"{target}:"))
+    return set(rule.split("|")[0].split(":", 1)[1].split())
+
+
+def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
+    """The notebook rule's prerequisites: the study's modules, not the benchmarks or the recipe sweep."""
+    needs = _make_rule("runs/default/notebooks/%.ipynb")
+    assert {
+        "notebooks/%.ipynb",
+        "params/default.yaml",
+        "hmg/study/steps.py",
+        "hmg/evaluate/rollout.py",
+        "hmg/sim/collect.py",
+        "hmg/config.py",
+    } <= needs
+    assert not {n for n in needs if n.startswith("hmg/bench/")} | (needs & {"hmg/study/calibrate.py"})
+
+
+def test_make_rebuilds_the_data_for_exactly_the_code_it_fingerprints():
+    """The data target's sources are the files whose text the collection's fingerprint hashes."""
+    from hmg.sim.collect import generating_files
+
+    needs = _make_rule("runs/default/data/.done")
+    sources = {n for n in needs if n.startswith("hmg/")}
+    assert sources == {str(p.relative_to(ROOT)) for p in generating_files()}
+    assert "hmg/sim/collect.py" in sources and "hmg/mocapact/h5.py" in sources

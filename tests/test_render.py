@@ -1,9 +1,10 @@
 """Headless rendering: the prompted humanoid is red, the predicting one bronze, the ghost grey."""
+
 import numpy as np
 import pytest
 
-from hmg.humanoid import Humanoid
-from hmg.render import Renderer, filmstrip, reference_qpos, save_video
+from hmg.evaluate.render import Renderer, filmstrip, reference_qpos, save_video
+from hmg.sim.humanoid import Humanoid
 
 
 @pytest.fixture(scope="module")

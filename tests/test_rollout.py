@@ -1,16 +1,21 @@
 """Motion completion through the real entry points: falls, caps, prompts, determinism, bad input."""
+
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from hmg import rollout as R
-from hmg import train as T
-from hmg.data import clip_frames, describe, read_split
+from hmg.__main__ import main
+from hmg.config import RolloutConfig, TrainConfig
+from hmg.evaluate import rollout as R
+from hmg.evaluate.records import load_records, save_records
+from hmg.mocapact.dataset import clip_frames, describe, read_split
 
-FAST = ["--preset", "nano", "--batch-size", "8", "--val-interval", "10", "--val-windows", "32",
-        "--checkpoint-interval", "10", "--warmup", "2", "--obs-var-floor", "1e-4", "--quiet"]
+FAST = (
+    "--preset nano --batch-size 8 --val-interval 10 --val-windows 32 --checkpoint-interval 10 --warmup 2 "
+    "--obs-var-floor 1e-4 --quiet"
+).split()
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +23,14 @@ def setup(tiny_runs, tmp_path_factory):
     paths, _ = tiny_runs
     out = tmp_path_factory.mktemp("models")
     runs = str(paths.root.parent)
-    assert T.main(["scratch", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "10", "--out", str(out / "s")]) == 0
-    assert T.main(["pretrain", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "10", "--out", str(out / "p")]) == 0
+    assert (
+        main(["train", "scratch", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "10", "--out", str(out / "s")])
+        == 0
+    )
+    assert (
+        main(["train", "pretrain", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "10", "--out", str(out / "p")])
+        == 0
+    )
     ckpt = torch.load(out / "s" / "best.pt", weights_only=False)
     ckpt["model"]["head.weight"].zero_()  # a policy that always outputs ctrl 0
     torch.save(ckpt, out / "zero.pt")
@@ -34,7 +45,7 @@ def by_key(records):
 
 def test_zero_actions_fall_after_the_prompt_and_the_expert_reaches_the_cap(setup):
     paths, out, clips = setup
-    cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=150, batch_size=2, workers=2, start="clip_start")
+    cfg = RolloutConfig(episodes_per_clip=2, max_steps=150, batch_size=2, workers=2, start="clip_start")
     zero = R.evaluate(out / "zero.pt", clips, paths.clips, cfg, progress=False)
     expert = R.evaluate(None, clips, paths.clips, cfg, progress=False)
     for r in zero:
@@ -45,22 +56,29 @@ def test_zero_actions_fall_after_the_prompt_and_the_expert_reaches_the_cap(setup
         assert r["capped"] and not r["fell"] and r["length"] == cfg.max_steps
     # During the prompt both follow the expert: identical joints up to step 32.
     for key, r in by_key(zero).items():
-        np.testing.assert_array_equal(r["joints"][:cfg.prompt_steps + 1], by_key(expert)[key]["joints"][:cfg.prompt_steps + 1])
+        np.testing.assert_array_equal(
+            r["joints"][: cfg.prompt_steps + 1], by_key(expert)[key]["joints"][: cfg.prompt_steps + 1]
+        )
 
 
 def test_same_seed_same_records_whatever_the_process_count(setup, tmp_path):
     paths, out, clips = setup
-    cfg = R.RolloutConfig(episodes_per_clip=3, max_steps=60, batch_size=2, workers=2)
+    cfg = RolloutConfig(episodes_per_clip=3, max_steps=60, batch_size=2, workers=2)
     a = R.evaluate(out / "s", clips, paths.clips, cfg, progress=False)
-    b = R.evaluate(out / "s", clips, paths.clips, R.RolloutConfig(**{**cfg.__dict__, "workers": 1, "batch_size": 4}),
-                   progress=False)
+    b = R.evaluate(
+        out / "s",
+        clips,
+        paths.clips,
+        RolloutConfig(**{**cfg.__dict__, "workers": 1, "batch_size": 4}),
+        progress=False,
+    )
     assert len({r["start"] for r in a}) > 1  # random start frames
     for key, r in by_key(a).items():
         s = by_key(b)[key]
         assert (r["start"], r["length"], r["fell"]) == (s["start"], s["length"], s["fell"])
         np.testing.assert_allclose(r["joints"], s["joints"], atol=1e-5)
-    path = R.save_records(a, tmp_path / "eval" / "s-train.npz", {"model": "s", "split": "train", "seed": 0})
-    loaded, meta = R.load_records(path)
+    path = save_records(a, tmp_path / "eval" / "s-train.npz", {"model": "s", "split": "train", "seed": 0})
+    loaded, meta = load_records(path)
     assert meta["model"] == "s" and len(loaded) == len(a)
     np.testing.assert_array_equal(loaded[3]["reference_joints"], a[3]["reference_joints"])
     assert path.with_suffix(".csv").read_text().splitlines()[0].startswith("seed,split,model,clip")
@@ -69,26 +87,28 @@ def test_same_seed_same_records_whatever_the_process_count(setup, tmp_path):
 def test_entry_point_and_bad_input(setup, tmp_path, capsys):
     paths, out, clips = setup
     runs = str(paths.root.parent)
-    args = ["--scale", "smoke", "--runs", runs, "--episodes-per-clip", "1", "--max-steps", "40", "--quiet"]
-    assert R.main([*args, "--model", str(out / "s"), "--split", "val", "--out", str(tmp_path / "e.npz")]) == 0
+    args = ["evaluate", "--scale", "smoke", "--runs", runs, "--episodes-per-clip", "1", "--max-steps", "40", "--quiet"]
+    assert main([*args, "--model", str(out / "s"), "--split", "val", "--out", str(tmp_path / "e.npz")]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["episodes"] == 2 and (tmp_path / "e.csv").exists()
-    assert R.main([*args, "--model", str(out / "p")]) == 2
+    assert main([*args, "--model", str(out / "p")]) == 2
     assert "needs an action head" in capsys.readouterr().err
-    assert R.main([*args, "--model", str(tmp_path / "nothing")]) == 2
+    assert main([*args, "--model", str(tmp_path / "nothing")]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no expert reference"):
-        R.evaluate(out / "s", {"SYN_ghost_000": 100}, paths.clips, R.RolloutConfig(), progress=False)
+        R.evaluate(out / "s", {"SYN_ghost_000": 100}, paths.clips, RolloutConfig(), progress=False)
 
 
 def test_scores_from_records(setup):
-    from hmg import metrics as M
-    from hmg.train import model_from_checkpoint
+    from hmg.evaluate import metrics as M
+    from hmg.learn.checkpoint import model_from_checkpoint
 
     paths, out, clips = setup
-    cfg = R.RolloutConfig(episodes_per_clip=2, max_steps=120, batch_size=2, workers=2)
-    records = {"scratch": R.evaluate(out / "s", clips, paths.clips, cfg, progress=False),
-               "zero": R.evaluate(out / "zero.pt", clips, paths.clips, cfg, progress=False)}
+    cfg = RolloutConfig(episodes_per_clip=2, max_steps=120, batch_size=2, workers=2)
+    records = {
+        "scratch": R.evaluate(out / "s", clips, paths.clips, cfg, progress=False),
+        "zero": R.evaluate(out / "zero.pt", clips, paths.clips, cfg, progress=False),
+    }
     real = R.evaluate(None, clips, paths.clips, cfg, progress=False)
     table = M.prediction_scores(records, real, model_from_checkpoint(out / "p"), div_n=5, replications=3, bootstrap=20)
     assert list(table["model"]) == ["scratch", "zero", "Real"]
@@ -103,52 +123,77 @@ def test_scores_from_records(setup):
 def test_perturbations_after_the_prompt(setup):
     paths, out, clips = setup
     base = dict(episodes_per_clip=2, max_steps=80, batch_size=2, workers=2)
-    clean = by_key(R.evaluate(None, clips, paths.clips, R.RolloutConfig(**base), progress=False))
-    noisy = R.evaluate(None, clips, paths.clips, R.RolloutConfig(**base, noise=0.2), progress=False)
-    again = by_key(R.evaluate(None, clips, paths.clips, R.RolloutConfig(**{**base, "workers": 1}, noise=0.2), progress=False))
-    prompt = R.RolloutConfig().prompt_steps
+    clean = by_key(R.evaluate(None, clips, paths.clips, RolloutConfig(**base), progress=False))
+    noisy = R.evaluate(None, clips, paths.clips, RolloutConfig(**base, noise=0.2), progress=False)
+    again = by_key(
+        R.evaluate(None, clips, paths.clips, RolloutConfig(**{**base, "workers": 1}, noise=0.2), progress=False)
+    )
+    prompt = RolloutConfig().prompt_steps
     for r in noisy:
         c = clean[(r["clip"], r["episode"])]
-        np.testing.assert_array_equal(r["joints"][:prompt + 1], c["joints"][:prompt + 1])  # the prompt is clean
-        assert np.abs(r["joints"][prompt + 2:] - c["joints"][prompt + 2:len(r["joints"])]).max() > 1e-3
+        np.testing.assert_array_equal(r["joints"][: prompt + 1], c["joints"][: prompt + 1])  # the prompt is clean
+        assert np.abs(r["joints"][prompt + 2 :] - c["joints"][prompt + 2 : len(r["joints"])]).max() > 1e-3
         np.testing.assert_array_equal(r["joints"], again[(r["clip"], r["episode"])]["joints"])  # seeded per episode
     # A push of 200 N·s (about 3 m/s for 70 kg) topples the expert within 1.5 s; without it, it stands.
-    pushed = R.evaluate(None, clips, paths.clips, R.RolloutConfig(**base, push=200.0), progress=False)
+    pushed = R.evaluate(None, clips, paths.clips, RolloutConfig(**base, push=200.0), progress=False)
     assert all(r["fell"] for r in pushed)
     assert not any(r["fell"] for r in clean.values())
     with pytest.raises(ValueError, match="must be >= 0"):
-        R.RolloutConfig(push=-1.0)
+        RolloutConfig(push=-1.0)
 
 
 def test_memoryless_baseline_trains_and_acts_on_one_observation(setup, tiny_runs, tmp_path):
     paths, out, clips = setup
     runs = str(paths.root.parent)
-    assert T.main(["scratch", "--scale", "smoke", "--runs", runs, *FAST, "--steps", "6", "--context", "1",
-                   "--out", str(tmp_path / "m")]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "scratch",
+                "--scale",
+                "smoke",
+                "--runs",
+                runs,
+                *FAST,
+                "--steps",
+                "6",
+                "--context",
+                "1",
+                "--out",
+                str(tmp_path / "m"),
+            ]
+        )
+        == 0
+    )
     policy = R.Policy(tmp_path / "m")
     assert policy.context == 1 and policy.model.pos_emb.shape[1] == 1
-    records = R.evaluate(tmp_path / "m", clips, paths.clips, R.RolloutConfig(episodes_per_clip=1, max_steps=40,
-                                                                               batch_size=2, workers=1), progress=False)
+    records = R.evaluate(
+        tmp_path / "m",
+        clips,
+        paths.clips,
+        RolloutConfig(episodes_per_clip=1, max_steps=40, batch_size=2, workers=1),
+        progress=False,
+    )
     assert len(records) == len(clips) and all(r["length"] > 32 for r in records)
     with pytest.raises(ValueError, match="divisor"):
-        T.TrainConfig(context=5)
+        TrainConfig(context=5)
 
 
 def test_replayed_prompt_reproduces_the_recorded_rollout(setup):
-    from hmg.data import read_episode
+    from hmg.mocapact.dataset import read_episode
 
     paths, out, clips = setup
-    cfg = R.RolloutConfig(episodes_per_clip=1, max_steps=60, batch_size=4, workers=1)
+    cfg = RolloutConfig(episodes_per_clip=1, max_steps=60, batch_size=4, workers=1)
     data = paths.dataset("large")
     episodes = R.plan_replays(data, list(clips), cfg)
     assert len(episodes) == len(clips) and all(e.replay is not None for e in episodes)
     records = R.evaluate(out / "s", clips, paths.clips, cfg, progress=False, episodes=episodes)
     info = describe(data, [episodes[0].clip], check_episodes=False)[0]
     recorded, _ = read_episode(info.path, info.snippets[0].name, 0)
-    replayed = records[0]["observations"][:cfg.prompt_steps + 1]
+    replayed = records[0]["observations"][: cfg.prompt_steps + 1]
     # The state rebuilt from the first row and the recorded actions give the recorded observations back,
     # up to float32 rounding of the state amplified over 32 steps.
-    np.testing.assert_allclose(replayed[:, :56], recorded[:cfg.prompt_steps + 1, :56], atol=5e-3)
+    np.testing.assert_allclose(replayed[:, :56], recorded[: cfg.prompt_steps + 1, :56], atol=5e-3)
     assert records[0]["prompt"] == "replay"
     with pytest.raises(ValueError, match="fewer than the 500 prompt steps"):
         R.replay_prompt(info.path, info.snippets[0].name, 0, steps=500)
@@ -156,7 +201,7 @@ def test_replayed_prompt_reproduces_the_recorded_rollout(setup):
 
 def test_rollout_benchmark_runs_on_the_public_worker_api(setup):
     """`hmg.bench` times batched motion completion through `start_worker` / `tracked_clip` / `run_batch`."""
-    from hmg.bench import bench_rollout
+    from hmg.bench.rollout import bench_rollout
 
     paths, out, clips = setup
     result = bench_rollout(out / "s", paths.clips, clips, steps=40, batch=4)

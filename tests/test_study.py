@@ -1,14 +1,17 @@
 """The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
+
 import pytest
 import yaml
 
-from hmg import calibrate, study
-from hmg.paths import PARAMS
+from hmg.__main__ import main
+from hmg.config import Params, StudyConfig, load_params
+from hmg.paths import PARAMS, RunPaths
+from hmg.study import Study
 
 
 def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     paths, _ = tiny_runs
-    assert calibrate.main(["--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
+    assert main(["calibrate", "--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
     table = (paths.root / "figures" / "calibration.csv").read_text().splitlines()
     assert table[0].startswith("regime,data,share of the set,lr,dropout,steps,best val MSE")
     assert [row.split(",")[0] for row in table[1:]] == ["scratch", "finetune"]
@@ -19,14 +22,15 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
 def test_bad_study_and_calibration_sections(tmp_path, capsys):
     smoke = yaml.safe_load((PARAMS / "smoke.yaml").read_text())
     bad = tmp_path / "bad.yaml"
-    bad.write_text(yaml.safe_dump({**smoke, "study": {"seeds": [0], "sedes": [1]}, "calibration": {"jobs": 1, "pionts": []}}))
-    with pytest.raises(ValueError, match=r"bad.yaml study: unknown keys \['sedes'\]"):
-        study.study_config(str(bad))
-    assert calibrate.main(["--scale", str(bad)]) == 2
+    bad.write_text(yaml.safe_dump({**smoke, "study": {"seeds": [0], "sedes": [1]}}))
+    with pytest.raises(ValueError, match=r"bad.yaml: study: unknown keys \['sedes'\]"):
+        load_params(str(bad))
+    bad.write_text(yaml.safe_dump({**smoke, "calibration": {"jobs": 1, "pionts": []}}))
+    assert main(["calibrate", "--scale", str(bad)]) == 2
     assert "calibration: unknown keys ['pionts']" in capsys.readouterr().err
 
 
 def test_seeds_per_model():
-    cfg = study.StudyConfig(seeds=(0, 1, 2), ablation_seeds=(5,))
-    assert cfg.seeds_of("HMG") == (0, 1, 2) and cfg.seeds_of("MoCapAct-Small", [7]) == (7,)
-    assert cfg.seeds_of("HMG-half") == cfg.seeds_of("Memoryless-Large") == (5,)
+    s = Study(Params("smoke", study=StudyConfig(seeds=(0, 1, 2), ablation_seeds=(5,))), RunPaths.for_scale("smoke"))
+    assert s.seeds_of("HMG") == (0, 1, 2) and s.seeds_of("MoCapAct-Small", [7]) == (7,)
+    assert s.seeds_of("HMG-half") == s.seeds_of("Memoryless-Large") == (5,)

@@ -1,4 +1,5 @@
 """Tiny real runs of the training entry point: three regimes, resume after SIGKILL, DDP, bad input."""
+
 import json
 import os
 import shutil
@@ -11,15 +12,18 @@ from pathlib import Path
 import pytest
 import torch
 
-from hmg import train as T
-from hmg.plots import learning_curves, save_figure
+from hmg.__main__ import main
+from hmg.io import read_jsonl, save_figure
+from hmg.study.plots import learning_curves
 
-TINY = ["--preset", "nano", "--batch-size", "8", "--val-interval", "10", "--val-windows", "64",
-        "--log-interval", "5", "--checkpoint-interval", "10", "--warmup", "5", "--obs-var-floor", "1e-4", "--quiet"]
+TINY = (
+    "--preset nano --batch-size 8 --val-interval 10 --val-windows 64 --log-interval 5 --checkpoint-interval 10 "
+    "--warmup 5 --obs-var-floor 1e-4 --quiet"
+).split()
 
 
 def run(paths, regime, *args):
-    return T.main([regime, "--scale", "smoke", "--runs", str(paths.root.parent), *TINY, *args])
+    return main(["train", regime, "--scale", "smoke", "--runs", str(paths.root.parent), *TINY, *args])
 
 
 def weights(path):
@@ -38,10 +42,30 @@ def test_three_regimes(tiny_runs, tmp_path):
     paths, _ = tiny_runs
     out = tmp_path / "models"
     assert run(paths, "pretrain", "--steps", "20", "--data", "large", "--out", str(out / "pre")) == 0
-    assert run(paths, "finetune", "--steps", "20", "--data", "small", "--init", str(out / "pre"),
-               "--lr", "3e-4", "--freeze", "all-but-last-1", "--out", str(out / "hmg")) == 0
+    assert (
+        run(
+            paths,
+            "finetune",
+            "--steps",
+            "20",
+            "--data",
+            "small",
+            "--init",
+            str(out / "pre"),
+            "--lr",
+            "3e-4",
+            "--freeze",
+            "all-but-last-1",
+            "--out",
+            str(out / "hmg"),
+        )
+        == 0
+    )
     assert run(paths, "scratch", "--steps", "20", "--data", "small", "--fraction", "0.5", "--out", str(out / "s")) == 0
-    pre, hmg = torch.load(out / "pre" / "best.pt", weights_only=False), torch.load(out / "hmg" / "last.pt", weights_only=False)
+    pre, hmg = (
+        torch.load(out / "pre" / "best.pt", weights_only=False),
+        torch.load(out / "hmg" / "last.pt", weights_only=False),
+    )
     assert pre["head"] == "observation" and pre["model"]["head.weight"].shape == (206, 32)
     assert hmg["head"] == "action" and hmg["model"]["head.weight"].shape == (56, 32)
     # Frozen blocks are the pretrained ones; the normalisation is the pretraining set's.
@@ -50,9 +74,9 @@ def test_three_regimes(tiny_runs, tmp_path):
     assert not torch.equal(hmg["model"]["blocks.1.ln1.weight"], pre["model"]["blocks.1.ln1.weight"])
     config = json.loads((out / "hmg" / "config.json").read_text())
     assert config["train"]["regime"] == "finetune" and config["parameters"] == 34912
-    log = [json.loads(l) for l in (out / "hmg" / "log.jsonl").read_text().splitlines()]
-    assert [l["step"] for l in log] == [5, 10, 15, 20]
-    assert all({"train_loss", "samples_per_s", "wall_s"} <= l.keys() for l in log)
+    log = read_jsonl(out / "hmg" / "log.jsonl")
+    assert [line["step"] for line in log] == [5, 10, 15, 20]
+    assert all({"train_loss", "samples_per_s", "wall_s"} <= line.keys() for line in log)
     assert "val_mse" in log[1] and log[-1]["val_mse"] > 0
     fig = learning_curves({"pretrain": out / "pre", "HMG": out / "hmg", "scratch": out / "s"})
     png, pdf = save_figure(fig, tmp_path / "fig", "learning_curves")
@@ -66,15 +90,32 @@ def test_three_regimes(tiny_runs, tmp_path):
     moved = tmp_path / "moved"
     shutil.move(out, moved)
     mtime = (moved / "hmg" / "last.pt").stat().st_mtime_ns
-    assert run(paths, "finetune", "--steps", "20", "--data", "small", "--init", str(moved / "pre"),
-               "--lr", "3e-4", "--freeze", "all-but-last-1", "--out", str(moved / "hmg")) == 0
+    assert (
+        run(
+            paths,
+            "finetune",
+            "--steps",
+            "20",
+            "--data",
+            "small",
+            "--init",
+            str(moved / "pre"),
+            "--lr",
+            "3e-4",
+            "--freeze",
+            "all-but-last-1",
+            "--out",
+            str(moved / "hmg"),
+        )
+        == 0
+    )
     assert (moved / "hmg" / "last.pt").stat().st_mtime_ns == mtime
 
 
 def test_killed_run_resumes_to_the_same_weights(tiny_runs, tmp_path):
     paths, _ = tiny_runs
-    cmd = [sys.executable, "-m", "hmg.train", "scratch", "--scale", "smoke", "--runs", str(paths.root.parent),
-           *TINY, "--steps", "400", "--dropout", "0.1", "--data", "large"]
+    cmd = [sys.executable, *"-m hmg train scratch --scale smoke --runs".split(), str(paths.root.parent), *TINY]
+    cmd += "--steps 400 --dropout 0.1 --data large".split()
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([*cmd, "--out", str(tmp_path / "whole")], check=True, env=env, capture_output=True)
     killed = tmp_path / "killed"
@@ -90,24 +131,32 @@ def test_killed_run_resumes_to_the_same_weights(tiny_runs, tmp_path):
     final = torch.load(killed / "last.pt", weights_only=False)
     assert final["done"] and final["step"] == 400
     assert_same_weights(weights(tmp_path / "whole" / "last.pt"), final["model"])
-    steps = [json.loads(l)["step"] for l in (killed / "log.jsonl").read_text().splitlines()]
+    steps = [line["step"] for line in read_jsonl(killed / "log.jsonl")]
     assert steps == list(range(5, 401, 5))  # the log reads as one run
 
 
-@pytest.mark.skipif(shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists(),
-                    reason="torchrun is not installed")
+@pytest.mark.skipif(
+    shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists(),
+    reason="torchrun is not installed",
+)
 def test_two_processes_match_one_with_the_same_global_batch(tiny_runs, tmp_path):
     paths, _ = tiny_runs
-    args = ["-m", "hmg.train", "scratch", "--scale", "smoke", "--runs", str(paths.root.parent), *TINY,
-            "--steps", "15", "--data", "large"]
+    args = [*"-m hmg train scratch --scale smoke --runs".split(), str(paths.root.parent), *TINY]
+    args += "--steps 15 --data large".split()
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, *args, "--out", str(tmp_path / "one")], check=True, env=env, capture_output=True)
     torchrun = str(Path(sys.executable).parent / "torchrun")
-    out = subprocess.run([torchrun, "--standalone", "--nproc_per_node=2", *args, "--out", str(tmp_path / "two")],
-                         env=env, capture_output=True, text=True)
+    out = subprocess.run(
+        [torchrun, "--standalone", "--nproc_per_node=2", *args, "--out", str(tmp_path / "two")],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads((tmp_path / "two" / "config.json").read_text())["world_size"] == 2
-    assert_same_weights(weights(tmp_path / "one" / "last.pt"), weights(tmp_path / "two" / "last.pt"), atol=1e-5, rtol=1e-4)
+    assert_same_weights(
+        weights(tmp_path / "one" / "last.pt"), weights(tmp_path / "two" / "last.pt"), atol=1e-5, rtol=1e-4
+    )
 
 
 def test_bad_input(tiny_runs, tmp_path, capsys):
@@ -120,29 +169,72 @@ def test_bad_input(tiny_runs, tmp_path, capsys):
     assert "loss" in capsys.readouterr().err
     # Fine-tuning needs a pretraining checkpoint whose normalisation fits the data.
     assert run(paths, "scratch", "--steps", "5", "--out", str(tmp_path / "act")) == 0
-    assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", str(tmp_path / "act"),
-               "--out", str(tmp_path / "y")) == 2
+    assert (
+        run(
+            paths,
+            "finetune",
+            "--steps",
+            "5",
+            "--data",
+            "small",
+            "--init",
+            str(tmp_path / "act"),
+            "--out",
+            str(tmp_path / "y"),
+        )
+        == 2
+    )
     assert "observation head" in capsys.readouterr().err
     assert run(paths, "pretrain", "--steps", "5", "--out", str(tmp_path / "pre")) == 0
     ckpt = torch.load(tmp_path / "pre" / "best.pt", weights_only=False)
     ckpt["model"]["obs_mean"] += 100.0
     torch.save(ckpt, tmp_path / "shifted.pt")
-    assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", str(tmp_path / "shifted.pt"),
-               "--out", str(tmp_path / "z")) == 2
+    assert (
+        run(
+            paths,
+            "finetune",
+            "--steps",
+            "5",
+            "--data",
+            "small",
+            "--init",
+            str(tmp_path / "shifted.pt"),
+            "--out",
+            str(tmp_path / "z"),
+        )
+        == 2
+    )
     assert "normalisation does not match" in capsys.readouterr().err
     # A diverging run stops on the non-finite loss and names the last good checkpoint.
-    assert run(paths, "scratch", "--steps", "60", "--lr", "1e30", "--schedule", "constant",
-               "--out", str(tmp_path / "nan")) == 2
+    assert (
+        run(paths, "scratch", "--steps", "60", "--lr", "1e30", "--schedule", "constant", "--out", str(tmp_path / "nan"))
+        == 2
+    )
     err = capsys.readouterr().err
     assert "loss is" in err and "last good checkpoint" in err
     # The same run named with a relative path to its pretraining run is the same run.
     cwd = os.getcwd()
     os.chdir(tmp_path)
     try:
-        assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", "pre",
-                   "--out", str(tmp_path / "ft")) == 0
-        assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", str(tmp_path / "pre"),
-                   "--out", str(tmp_path / "ft")) == 0
+        assert (
+            run(paths, "finetune", "--steps", "5", "--data", "small", "--init", "pre", "--out", str(tmp_path / "ft"))
+            == 0
+        )
+        assert (
+            run(
+                paths,
+                "finetune",
+                "--steps",
+                "5",
+                "--data",
+                "small",
+                "--init",
+                str(tmp_path / "pre"),
+                "--out",
+                str(tmp_path / "ft"),
+            )
+            == 0
+        )
     finally:
         os.chdir(cwd)
     # Same directory, other settings: refused rather than mixed.

@@ -1,0 +1,279 @@
+"""python -m hmg VERB: the one command line (`python -m hmg --help` lists the verbs, `VERB --help` their
+options). Every verb takes `--scale` as a scale name (`params/<name>.yaml`) or a params file; the runs
+of either live under `runs/<the file's scale:>/`. Bad input ends with one `error: ...` line and exit
+status 2."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from hmg.config import (
+    FAMILIES,
+    LOCOMOTION_FAMILIES,
+    REGIMES,
+    RolloutConfig,
+    TrainConfig,
+    add_arguments,
+    build_config,
+    load_params,
+)
+from hmg.paths import RunPaths
+
+BAD_INPUT = 2
+
+
+def _common(p: argparse.ArgumentParser, quiet: bool = True) -> None:
+    p.add_argument(
+        "--scale", default="smoke", help="a scale (smoke, default, paper) or a params YAML file (default: smoke)"
+    )
+    p.add_argument("--runs", default=None, help="root of the run directories (default: runs/)")
+    if quiet:
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _overrides(args: argparse.Namespace, fields: list[str]) -> dict:
+    """The config fields given on the command line (those left at None come from the params file)."""
+    return {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
+
+
+# -- the verbs -------------------------------------------------------------------------------------------
+def data(args) -> int:
+    from hmg.sim import collect  # noqa: PLC0415 (a verb loads only its own stage)
+    from hmg.sim.quality import expert_quality_table  # noqa: PLC0415
+
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    params = load_params(args.scale)
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    mocapact_dir = args.mocapact_dir or params.data.mocapact_dir
+    if mocapact_dir:
+        collect.link_mocapact(mocapact_dir, paths)
+        return 0
+    if params.scale == "paper":
+        raise ValueError(
+            "the paper scale reads the real MoCapAct data: give --mocapact-dir DIR (make data "
+            "SCALE=paper MOCAPACT=DIR) with DIR/small and DIR/large"
+        )
+    rows = collect.collect(params.data, paths, progress=not args.quiet)
+    expert_quality_table(rows, paths.figures, params)
+    return 0
+
+
+def locomotion(args) -> int:
+    from hmg.sim import collect  # noqa: PLC0415
+    from hmg.sim.quality import expert_quality_table  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    if args.rollouts < 1:
+        raise ValueError(f"--rollouts: expected at least 1, got {args.rollouts}")
+    unknown = [f for f in args.families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"--families: unknown {unknown}; expected some of {FAMILIES}")
+    params = dataclasses.replace(params, data=dataclasses.replace(params.data, quality_rollouts=args.rollouts))
+    rows = collect.measure_candidates(params.data, tuple(args.families), paths, args.expert, not args.quiet)
+    name = "locomotion_quality" + ("" if args.expert == "shipped" else f"_{args.expert}")
+    print(expert_quality_table(rows, paths.figures, params, name=name, expert=args.expert).to_string())
+    return 0
+
+
+def inspect(args) -> int:
+    from hmg.mocapact.dataset import describe, summary  # noqa: PLC0415
+    from hmg.mocapact.layout import CONTEXT  # noqa: PLC0415
+
+    info = summary(describe(args.data_dir))
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print(
+            f"{args.data_dir}: {info['clips']} clips, {info['snippets']} snippets, {info['episodes']} episodes, "
+            f"{info['transitions']} transitions, {info['windows']} windows of {CONTEXT} steps; "
+            f"obs {info['obs_dim']} of proprio {info['proprio_dims']}, act {info['act_dim']}"
+        )
+    return 0
+
+
+def train(args) -> int:
+    from hmg.learn.train import train as train_run  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    cfg = params.train_config(args.regime, **_overrides(args, args.config_fields))
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    out = Path(args.out) if args.out else paths.models / cfg.name
+    record = train_run(cfg, out, paths, progress=not args.quiet)
+    if int(os.environ.get("RANK", 0)) == 0:
+        print(json.dumps({"out": str(out), **record}))
+    return 0
+
+
+def evaluate(args) -> int:
+    import numpy as np  # noqa: PLC0415
+
+    from hmg.evaluate import records, rollout  # noqa: PLC0415
+    from hmg.mocapact.dataset import clip_frames, read_split  # noqa: PLC0415
+    from hmg.mocapact.layout import CONTROL_TIMESTEP  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    cfg = build_config(
+        RolloutConfig,
+        {**dataclasses.asdict(params.rollout), **_overrides(args, args.config_fields)},
+        "the command line",
+    )
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    data_dir = paths.dataset("large")
+    names = read_split(data_dir, args.split)
+    name = args.name or (Path(args.model).name if args.model else "expert")
+    replays = rollout.plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None
+    recs = rollout.evaluate(
+        args.model, clip_frames(data_dir, names), paths.clips, cfg, progress=not args.quiet, episodes=replays
+    )
+    out = Path(args.out) if args.out else paths.evaluation / f"{name}-s{cfg.seed}-{args.split}.npz"
+    records.save_records(
+        recs, out, {"model": name, "split": args.split, "seed": cfg.seed}, config=dataclasses.asdict(cfg)
+    )
+    lengths_s = np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "episodes": len(recs),
+                "mean_length_s": float(lengths_s.mean()),
+                "fell": int(sum(r["fell"] for r in recs)),
+            }
+        )
+    )
+    return 0
+
+
+def calibrate(args) -> int:
+    from hmg.study.calibrate import calibrate as sweep  # noqa: PLC0415
+    from hmg.study.steps import open_study  # noqa: PLC0415
+
+    print(sweep(open_study(args.scale, args.runs), progress=not args.quiet).to_string(index=False))
+    return 0
+
+
+def model(args) -> int:
+    from hmg.learn.model import GPT, preset  # noqa: PLC0415
+
+    print(f"parameters: {GPT(preset(args.preset), args.head).n_params()}")
+    return 0
+
+
+def bench(args) -> int:
+    from hmg.bench.data import bench_reading  # noqa: PLC0415
+    from hmg.bench.rollout import bench_rollout  # noqa: PLC0415
+    from hmg.bench.simulation import bench_collection, bench_stepping_expert  # noqa: PLC0415
+    from hmg.bench.train import bench_all_training  # noqa: PLC0415
+    from hmg.mocapact.dataset import clip_frames  # noqa: PLC0415
+
+    data_dir = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
+    result = {
+        "collection": bench_collection(args.seconds),
+        "stepping_expert": bench_stepping_expert(),
+        "reading": bench_reading(data_dir),
+    }
+    if args.policy:
+        result["rollout"] = bench_rollout(args.policy, data_dir.parent.parent / "clips", clip_frames(data_dir))
+    result["training"] = bench_all_training(data_dir, args.threads)
+    print(json.dumps(result))
+    return 0
+
+
+# -- the parser ------------------------------------------------------------------------------------------
+def parser() -> argparse.ArgumentParser:
+    from hmg.sim.expert import STEPPING_EXPERTS  # noqa: PLC0415 (its names are the --expert choices)
+
+    top = argparse.ArgumentParser(prog="python -m hmg", description=__doc__.split("\n\n")[0])
+    verbs = top.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    def verb(fn, help_text: str) -> argparse.ArgumentParser:
+        p = verbs.add_parser(fn.__name__, help=help_text, description=help_text)
+        p.set_defaults(run=fn)
+        return p
+
+    p = verb(data, "build the embedded expert dataset of a scale (make data), or link the real MoCapAct files")
+    _common(p)
+    p.add_argument(
+        "--mocapact-dir",
+        default=None,
+        help="a directory with the real MoCapAct small/ and large/ (overrides data.mocapact_dir of the params file)",
+    )
+    p = verb(locomotion, "measure the expert on locomotion families without writing a dataset (make locomotion)")
+    _common(p)
+    p.add_argument(
+        "--families",
+        nargs="+",
+        default=list(LOCOMOTION_FAMILIES),
+        metavar="FAMILY",
+        help=f"the families to measure (default: {' '.join(LOCOMOTION_FAMILIES)})",
+    )
+    p.add_argument("--rollouts", type=int, default=8, help="noisy 10-s rollouts per behaviour (default: 8)")
+    p.add_argument(
+        "--expert",
+        choices=("shipped", *STEPPING_EXPERTS),
+        default="shipped",
+        help="the stepping expert on every family (default: each family's shipped one; another "
+        "one writes locomotion_quality_<expert>)",
+    )
+    p = verb(inspect, "check a MoCapAct-layout directory and count its clips, snippets, episodes and windows")
+    p.add_argument("data_dir", help="a directory of MoCapAct-layout clip files")
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+    p = verb(train, "train one run: pretrain, finetune or scratch (resumes a killed run)")
+    p.add_argument(
+        "regime",
+        choices=REGIMES,
+        help="pretrain (observations -> next observation), finetune (from --init, new action head) or scratch",
+    )
+    _common(p)
+    p.add_argument("--out", default=None, help="run directory (default: runs/<scale>/models/<run name>)")
+    p.set_defaults(config_fields=add_arguments(p, TrainConfig, skip=("regime",)))
+    p = verb(evaluate, "motion completion of a model (or of the expert) on a split's behaviours")
+    _common(p)
+    p.add_argument(
+        "--model",
+        default=None,
+        help="a run directory or checkpoint with an action head; omitted: the expert continues after the prompt (Real)",
+    )
+    p.add_argument("--name", default=None, help="model name in the records (default: the run directory)")
+    p.add_argument("--split", default="val", choices=("train", "val"), help="behaviours to evaluate on (default: val)")
+    p.add_argument("--out", default=None, help="the record file (default: runs/<scale>/evaluation/...)")
+    p.add_argument(
+        "--prompt",
+        default="expert",
+        choices=("expert", "replay"),
+        help="expert: the clip's expert drives the prompt; replay: a start-rollout's recorded "
+        "actions from its first state (for MoCapAct data, whose experts are not here)",
+    )
+    p.set_defaults(config_fields=add_arguments(p, RolloutConfig))
+    p = verb(calibrate, "the sweep that chose the scale's training recipe (make calibrate)")
+    _common(p)
+    p = verb(model, "print a GPT preset's parameter count")
+    p.add_argument("--preset", default="micro", help="nano, micro, mini or paper (default: micro)")
+    p.add_argument("--head", default="action", help="observation or action (default: action)")
+    p = verb(bench, "the benchmarks (make bench; run them alone on an idle machine)")
+    p.add_argument("--data", default=None, help="a MoCapAct-layout directory (default: runs/smoke/data/large)")
+    p.add_argument("--seconds", type=float, default=10.0, help="seconds per collection measurement (default: 10)")
+    p.add_argument("--policy", default=None, help="a run directory with an action head, for the rollout benchmark")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the training benchmark (default: 1)")
+    return top
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hmg.learn.checkpoint import TrainingError  # noqa: PLC0415
+
+    args = parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (ValueError, FileNotFoundError, TrainingError) as e:  # DataError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,311 @@
+"""Motion completion in MuJoCo: a one-second expert prompt, then the policy alone, until it falls or 15 s.
+
+    python -m hmg evaluate --scale default --model runs/default/models/finetune-small-s0 --name HMG
+
+MoCapAct's protocol (docs/protocols.md): a start frame drawn in the clip (or the clip start), 32
+prompt steps driven by the expert's clean action, then the policy. The policy's context is the last 32
+observations (a FIFO, as MoCapAct's GPTPolicy; fewer for a model with a shorter block), its action the
+predicted mean clipped to [-1, 1]. Two perturbations stress the policy after the prompt (both off in
+the paper's protocol): Gaussian execution noise on every action, and a horizontal push on the pelvis
+during the first policy step, its direction drawn per episode. The
+reference advances one frame per step and freezes at its last usable frame; an episode ends when a
+non-foot body touches the floor *and* the tracking error against the reference exceeds 0.3, or at 500
+steps (15 s) counted with the prompt. Episodes step in lock-step with one batched GPT forward per
+control step; batches are spread over processes. Episode i of a clip draws its start frame from
+(seed, clip, i), so results do not depend on the number of processes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import mujoco
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from hmg.config import RolloutConfig
+from hmg.learn.checkpoint import model_from_checkpoint
+from hmg.mocapact.dataset import describe
+from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP, REF_LOOKAHEAD, TERMINATION_ERROR
+from hmg.paths import expert_reference
+from hmg.seeding import stream
+from hmg.sim import tracking
+from hmg.sim.balance import Statics
+from hmg.sim.expert import build_standing
+from hmg.sim.humanoid import Humanoid
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    clip: str
+    index: int
+    start: int
+    replay: "Replay | None" = None
+    """A recorded start-rollout whose actions drive the prompt (else the expert drives it)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Replay:
+    """The prompt of MoCapAct data without its clip experts (docs/protocols.md): the state of
+    a start-rollout's first observation row, then its recorded executed actions, open-loop. Only
+    approximate: the state is rebuilt from float32 observations, and MuJoCo versions differ."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    act: np.ndarray
+    actions: np.ndarray  # (prompt steps, 56)
+
+
+STATE_OBSERVABLES = (
+    "position",
+    "orientation",
+    "joints_pos",
+    "joints_vel",
+    "sensors_velocimeter",
+    "sensors_gyro",
+    "actuator_activation",
+)
+
+
+def replay_prompt(path: str | os.PathLike, snippet: str, episode: int, steps: int = CONTEXT) -> Replay:
+    """The first `steps` recorded actions of an episode and the physics state of its first row, from
+    the observables that determine it (root position and orientation, root velocities from the
+    velocimeter and gyro at the root's origin, joint angles and velocities, actuator activations)."""
+    with h5py.File(path, "r") as f:
+        names = f["observable_indices/walker"]
+        missing = [n for n in STATE_OBSERVABLES if n not in names]
+        if missing:
+            raise ValueError(f"{path}: a replayed prompt needs observables {missing} (not stored)")
+        row = f[f"{snippet}/{episode}/observations/proprioceptive"][0]
+        actions = f[f"{snippet}/{episode}/actions"][:steps].astype(np.float64)
+        o = {n: row[names[n][()]].astype(np.float64) for n in STATE_OBSERVABLES}
+    if len(actions) < steps:
+        raise ValueError(f"{path}: {snippet}/{episode} has {len(actions)} actions, fewer than the {steps} prompt steps")
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, o["orientation"])
+    rotation = o["orientation"].reshape(3, 3)
+    qpos = np.r_[o["position"], quat, o["joints_pos"]]
+    qvel = np.r_[rotation @ o["sensors_velocimeter"], o["sensors_gyro"], o["joints_vel"]]
+    return Replay(qpos, qvel, o["actuator_activation"], actions)
+
+
+def plan_episodes(clips: dict[str, int], cfg: RolloutConfig) -> list[Episode]:
+    """`clips` maps clip id -> frame count. Start frames as MoCapAct's RSI: uniform in
+    [0, N - 1 - 5 - 31), so that a prompt and some policy steps fit before the reference ends."""
+    out = []
+    for clip, n_frames in clips.items():
+        last_start = max(n_frames - 1 - REF_LOOKAHEAD - (CONTEXT - 1), 1)
+        for i in range(cfg.episodes_per_clip):
+            rng = stream(cfg.seed, clip, i)
+            start = 0 if cfg.start == "clip_start" else int(rng.integers(0, last_start))
+            out.append(Episode(clip, i, start))
+    return out
+
+
+class Policy:
+    """A GPT with an action head as a batched controller over FIFO contexts of raw observations."""
+
+    def __init__(self, checkpoint: str | os.PathLike, dropout: bool = False):
+        self.model = model_from_checkpoint(checkpoint)
+        if self.model.head_kind != "action":
+            raise ValueError(
+                f"{checkpoint}: the model has an {self.model.head_kind} head; a policy needs an "
+                "action head (a fine-tuned or from-scratch run, not a pretraining run)"
+            )
+        self.model.train(dropout)
+        self.context = self.model.config.block_size
+        """Observations the model sees: the last `context` of the episode."""
+
+    @torch.no_grad()
+    def act(self, contexts: np.ndarray) -> np.ndarray:
+        """Actions for (B, t, 206) contexts (t <= context): the prediction at the last step, clipped."""
+        out = self.model.forward_last(torch.from_numpy(contexts))
+        return np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
+
+
+_worker: dict = {}
+
+
+def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> Policy | None:
+    """Set this process up for `run_batch`: the humanoid, the standing gain cached in `clips_dir`, a
+    cache of tracked references and the policy (None: the expert), which it returns. The pool's
+    initializer; a caller that runs batches in its own process calls it once."""
+    torch.set_num_threads(1)
+    h = Humanoid()
+    _worker.update(
+        h=h,
+        statics=Statics(h),
+        standing=build_standing(h, cache_dir=clips_dir),
+        clips_dir=Path(clips_dir),
+        tracked={},
+        policy=Policy(checkpoint, dropout) if checkpoint else None,
+    )
+    return _worker["policy"]
+
+
+def tracked_clip(clip: str, required: bool = True):
+    """This worker's tracked expert of `clip`, its reference loaded once (None if it has none and
+    it is not `required`)."""
+    cache = _worker["tracked"]
+    if clip not in cache:
+        path = expert_reference(_worker["clips_dir"], clip)
+        if not path.exists():
+            if not required:
+                return None
+            raise FileNotFoundError(f"{path}: clip {clip!r} has no expert reference in {_worker['clips_dir']}")
+        cache[clip] = tracking.load(_worker["h"], _worker["statics"], _worker["standing"], path)
+    return cache[clip]
+
+
+def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
+    """Step a batch of episodes in lock-step; returns one record per episode."""
+    episodes, cfg, batch_id = job
+    h, policy = _worker["h"], _worker["policy"]
+    if cfg.dropout:
+        torch.manual_seed(cfg.seed * 7919 + batch_id)
+    tracked = [tracked_clip(e.clip, required=e.replay is None or policy is None) for e in episodes]
+    datas = [_start(h, e, t) for e, t in zip(episodes, tracked)]
+    n = len(episodes)
+    # Perturbations draw from their own per-episode stream, so they do not depend on the batching.
+    perturb = [stream(cfg.seed, e.clip, e.index, 1) for e in episodes]
+    pushes = [
+        cfg.push / (CONTROL_TIMESTEP) * np.r_[np.cos(a), np.sin(a)]
+        for a in (rng.uniform(0, 2 * np.pi) for rng in perturb)
+    ]
+    obs = [[h.gpt_observation(d)] for d in datas]
+    qpos = [[d.qpos.copy()] for d in datas]
+    length = np.zeros(n, dtype=np.int64)
+    fell = np.zeros(n, dtype=bool)
+    active = np.ones(n, dtype=bool)
+    for step in range(cfg.max_steps):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        if step < cfg.prompt_steps or policy is None:  # no policy: the expert continues (the Real row)
+            actions = [
+                episodes[i].replay.actions[step]
+                if step < cfg.prompt_steps and episodes[i].replay
+                else tracked[i].expert.label(datas[i], episodes[i].start + step)
+                for i in idx
+            ]
+        else:
+            contexts = np.stack([np.asarray(obs[i][-policy.context :], dtype=np.float32) for i in idx])
+            actions = policy.act(contexts)
+        for i, a in zip(idx, actions):
+            d = datas[i]
+            if step >= cfg.prompt_steps and cfg.noise:
+                a = np.clip(a + cfg.noise * perturb[i].standard_normal(len(a)), -1.0, 1.0)
+            pushed = step == cfg.prompt_steps and cfg.push > 0
+            if pushed:
+                d.xfrc_applied[h.root_body, :2] = pushes[i]
+            h.step(d, a)
+            if pushed:
+                d.xfrc_applied[h.root_body] = 0.0
+            obs[i].append(h.gpt_observation(d))
+            qpos[i].append(d.qpos.copy())
+            length[i] = step + 1
+            if _terminated(h, d, tracked[i], episodes[i].start + step + 1):
+                fell[i], active[i] = True, False
+    return [
+        _record(h, e, t, obs[i], qpos[i], int(length[i]), bool(fell[i]), cfg)
+        for i, (e, t) in enumerate(zip(episodes, tracked))
+    ]
+
+
+def _start(h: Humanoid, episode: Episode, tracked) -> mujoco.MjData:
+    """The physics state an episode starts from: the reference's at its start frame, or a replay's."""
+    d = h.new_data()
+    if episode.replay is None:
+        tracked.expert.reset(d, episode.start)
+        return d
+    r = episode.replay
+    qpos, qvel = np.zeros(h.model.nq), np.zeros(h.model.nv)
+    qpos[:7], qpos[h.qpos_idx] = r.qpos[:7], r.qpos[7:]
+    qvel[:6], qvel[h.dof_idx] = r.qvel[:6], r.qvel[6:]
+    h.set_state(d, qpos, qvel, r.act)
+    return d
+
+
+def _reference_frame(tracked, frame: int) -> int:
+    """The reference frame compared at `frame`: it freezes REF_LOOKAHEAD frames before the clip's end."""
+    return min(frame, len(tracked.ref_joints) - 1 - REF_LOOKAHEAD)
+
+
+def _terminated(h: Humanoid, d: mujoco.MjData, tracked, frame: int) -> bool:
+    """MoCapAct's termination: a non-foot body on the floor and the tracking error above its threshold
+    (without a reference, as for real MoCapAct data without its mocap file, the contact alone)."""
+    if not h.non_foot_ground_contact(d):
+        return False
+    if tracked is None:
+        return True
+    f = _reference_frame(tracked, frame)
+    return h.termination_error(d, tracked.ref_joints[f], tracked.ref_bodies[f]) > TERMINATION_ERROR
+
+
+def _record(
+    h: Humanoid, e: Episode, tracked, obs: list, qpos: list, length: int, fell: bool, cfg: RolloutConfig
+) -> dict:
+    if tracked is None:
+        reference = np.full((length + 1, len(h.qpos_idx)), np.nan)
+    else:
+        reference = tracked.ref_joints[[_reference_frame(tracked, e.start + k) for k in range(length + 1)]]
+    qpos = np.array(qpos, dtype=np.float32)
+    return {
+        "clip": e.clip,
+        "family": tracked.behaviour.family if tracked else "",
+        "episode": e.index,
+        "start": e.start,
+        "prompt": "replay" if e.replay else "expert",
+        "length": length,
+        "fell": fell,
+        "capped": length == cfg.max_steps,
+        "observations": np.array(obs, dtype=np.float32),
+        "qpos": qpos,
+        "joints": qpos[:, h.qpos_idx],
+        "reference_joints": reference.astype(np.float32),
+    }
+
+
+def plan_replays(data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConfig) -> list[Episode]:
+    """Replayed prompts: per snippet, its first start-rollouts (at most episodes_per_clip)."""
+    out = []
+    for info in describe(data_dir, clips, check_episodes=False):
+        for s in info.snippets:
+            for i in range(min(s.n_start, cfg.episodes_per_clip)):
+                if s.lengths[i] >= cfg.prompt_steps:
+                    out.append(
+                        Episode(info.clip_id, len(out), s.start, replay_prompt(info.path, s.name, i, cfg.prompt_steps))
+                    )
+    return out
+
+
+def evaluate(
+    checkpoint: str | os.PathLike | None,
+    clips: dict[str, int],
+    clips_dir: str | os.PathLike,
+    cfg: RolloutConfig,
+    progress: bool = True,
+    episodes: list[Episode] | None = None,
+    desc: str = "episodes",
+) -> list[dict]:
+    """Motion-completion records for every planned episode (checkpoint None: the expert itself).
+    `episodes` overrides the plan (e.g. replayed prompts from `plan_replays`)."""
+    if checkpoint is not None:
+        Policy(checkpoint)  # fail here, with a clear message, not inside a worker
+    if episodes is None:
+        missing = [c for c in clips if not expert_reference(clips_dir, c).exists()]
+        if missing:
+            raise FileNotFoundError(f"{clips_dir}: no expert reference for clips {missing}")
+        episodes = plan_episodes(clips, cfg)
+    # Batches of at most batch_size, as even as the workers allow (results do not depend on batching).
+    size = max(1, min(cfg.batch_size, -(-len(episodes) // max(1, cfg.workers))))
+    jobs = [(episodes[i : i + size], cfg, b) for b, i in enumerate(range(0, len(episodes), size))]
+    init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
+    with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=start_worker, initargs=init) as pool:
+        batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc=desc, unit="batch", disable=not progress))
+    return [r for batch in batches for r in batch]

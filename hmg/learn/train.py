@@ -1,0 +1,392 @@
+"""One training loop for the paper's three regimes: pretrain (observations -> next observation),
+finetune (the pretrained trunk with a new action head) and scratch (the baselines).
+
+    python -m hmg train pretrain --scale default              # Large, observations only
+    python -m hmg train finetune --scale default --init DIR   # new action head, trained on Small
+    python -m hmg train scratch  --scale default --data small # the baselines (also --data large)
+    torchrun --nproc_per_node=N -m hmg train ...              # the same, data-parallel (DDP)
+
+Pretraining regresses the next step's normalised observation with MSE: the paper calls its loss a
+cross-entropy, which has no meaning for continuous targets. A run writes `config.json`, a JSONL log and
+checkpoints (`last.pt` at an interval and at the end, `best.pt` by validation MSE) into its directory;
+rerunning the same command resumes from `last.pt` and ends with the same weights as an uninterrupted
+run. Batches are a pure function of (seed, step), so the data position is the step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from hmg.config import TrainConfig
+from hmg.io import read_jsonl, write_json, write_text
+from hmg.learn.checkpoint import (
+    TrainingError,
+    load_checkpoint,
+    model_from_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
+from hmg.learn.model import GPT, preset
+from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats
+from hmg.mocapact.dataset import read_split
+from hmg.paths import RunPaths
+
+GAUSSIAN_STD = 0.1  # MoCapAct's fixed policy std
+
+
+# -- distributed ---------------------------------------------------------------------------------
+@dataclass
+class World:
+    rank: int = 0
+    size: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_world() -> World:
+    if "WORLD_SIZE" not in os.environ or int(os.environ["WORLD_SIZE"]) == 1:
+        return World(device=torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+    cuda = torch.cuda.is_available()
+    dist.init_process_group("nccl" if cuda else "gloo")
+    rank, size = dist.get_rank(), dist.get_world_size()
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}") if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    return World(rank, size, device)
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    if cfg.schedule == "constant":
+        return cfg.lr
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = min((step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1), 1.0)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def batch_indices(cfg: TrainConfig, step: int, n: int, world: World) -> np.ndarray:
+    """This process's share of the global batch of `step` (the same global batch for any world size)."""
+    if cfg.batch_size % world.size:
+        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by {world.size} processes")
+    global_batch = np.random.default_rng([cfg.seed, step]).integers(0, n, cfg.batch_size)
+    return global_batch[world.rank :: world.size]
+
+
+def loss_fn(
+    forward, normalise, cfg: TrainConfig, obs: torch.Tensor, target: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(training loss, mean squared error). `forward` is the model or its DDP wrapper (which
+    synchronises gradients only through its own call); pretraining targets are normalised."""
+    if cfg.context is not None:  # shorter blocks: the windows' consecutive pieces
+        obs, target = (a.reshape(-1, cfg.context, a.shape[-1]) for a in (obs, target))
+    pred = forward(obs).float()
+    if cfg.regime == "pretrain":
+        target = normalise(target)
+    mse = F.mse_loss(pred, target)
+    if cfg.loss == "gaussian_nll":
+        nll = 0.5 * ((target - pred) / GAUSSIAN_STD) ** 2 + math.log(GAUSSIAN_STD) + 0.5 * math.log(2 * math.pi)
+        return nll.sum(), mse
+    return mse, mse
+
+
+def check_normalisation(ckpt_path: Path, mean: np.ndarray, var: np.ndarray, model: GPT, data: str) -> None:
+    """A pretrained trunk only fits data of the same kind: the statistics must broadly agree."""
+    cm, cv = model.obs_mean.numpy(), model.obs_var.numpy()
+    if cm.shape != mean.shape:
+        raise TrainingError(f"{ckpt_path}: observation size {cm.shape[0]} does not match the data's {mean.shape[0]}")
+    std = np.sqrt(np.maximum(np.maximum(cv, var), 1e-6))
+    off = np.abs(cm - mean) / std > 1.0
+    if off.mean() > 0.05:
+        raise TrainingError(
+            f"{ckpt_path}: its observation normalisation does not match {data} "
+            f"({off.sum()} of {len(off)} dims differ by more than one std)"
+        )
+
+
+@torch.no_grad()
+def validate(model: GPT, cfg: TrainConfig, val: WindowDataset, world: World) -> float:
+    model.eval()
+    n = min(cfg.val_windows, len(val))
+    idx = np.random.default_rng([cfg.seed, 2**31]).choice(len(val), n, replace=False)
+    total = 0.0
+    for start in range(0, n, 256):
+        obs, target = (torch.from_numpy(a).to(world.device) for a in val.batch(idx[start : start + 256]))
+        total += loss_fn(model, model.normalise, cfg, obs, target)[1].item() * len(obs)
+    model.train()
+    return total / n
+
+
+# -- the run ------------------------------------------------------------------------------------------
+def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: bool = True) -> dict:
+    """Train (or resume) one run into `out`; returns the final record."""
+    world = init_world()
+    torch.set_num_threads(cfg.threads)
+    if world.device.type == "cpu":
+        torch.use_deterministic_algorithms(True)
+    out = Path(out)
+    data_dir = Path(cfg.data) if Path(cfg.data).is_dir() else paths.dataset(cfg.data)
+    train_set, val_set = datasets(cfg, data_dir, paths.cache, world, progress)
+    torch.manual_seed(cfg.seed)  # initial weights (and a fine-tuned run's new head) follow the seed
+    model = initial_model(cfg, data_dir).to(world.device)
+    optimizer = model.optimizer(cfg.lr, cfg.weight_decay, cfg.betas)
+    run = Run(cfg, out, world, model, optimizer, _stored(cfg, out))
+    if run.last.exists():
+        finished = run.resume()
+        if finished is not None:
+            return finished
+    elif world.main:
+        write_json(
+            out / "config.json",
+            {
+                "train": run.stored,
+                "model": model.architecture(),
+                "parameters": model.n_params(),
+                "world_size": world.size,
+                "train_windows": len(train_set),
+                "val_windows": len(val_set),
+            },
+            indent=2,
+        )
+    final = run.loop(train_set, val_set, progress)
+    if world.size > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return final
+
+
+def datasets(
+    cfg: TrainConfig, data_dir: Path, cache_dir: Path, world: World, progress: bool
+) -> tuple[WindowDataset, WindowDataset]:
+    """The training and validation windows of a run, through the window cache (built by one process)."""
+    train_clips = read_split(data_dir, "train")
+    val_clips = read_split(data_dir, "val")
+    target = "next_obs" if cfg.regime == "pretrain" else "actions"
+    if world.main:  # one process builds the cache, the others then find it
+        build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=progress)
+        build_cache(data_dir, cache_dir, val_clips, 1.0, progress=progress)
+    if world.size > 1:
+        dist.barrier()
+    train_set = WindowDataset(
+        build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=False), target, upsample=cfg.upsample
+    )
+    val_set = WindowDataset(build_cache(data_dir, cache_dir, val_clips, 1.0, progress=False), target)
+    return train_set, val_set
+
+
+def initial_model(cfg: TrainConfig, data_dir: Path) -> GPT:
+    """A new GPT with the data's normalisation, or, to fine-tune, the pretrained one with a new action head."""
+    overrides = {} if cfg.dropout is None else {"dropout": cfg.dropout}
+    if cfg.context is not None:
+        overrides["block_size"] = cfg.context
+    mean, var = normalisation_stats(data_dir)
+    if cfg.regime != "finetune":
+        model = GPT(preset(cfg.preset, **overrides), cfg.head)
+        model.set_normalisation(mean, np.maximum(var, cfg.obs_var_floor))
+        return model
+    init = resolve_checkpoint(cfg.init)
+    model = model_from_checkpoint(init)
+    if model.head_kind != "observation":
+        raise TrainingError(f"{init}: expected a pretraining checkpoint (observation head), got {model.head_kind}")
+    if overrides:
+        model = _with_config(model, dataclasses.replace(model.config, **overrides))
+    check_normalisation(init, mean, var, model, str(data_dir))
+    model.swap_head("action")
+    model.freeze(cfg.freeze)
+    return model
+
+
+@dataclass
+class Run:
+    """A run's state between steps: what a checkpoint saves and a resumed run restores."""
+
+    cfg: TrainConfig
+    out: Path
+    world: World
+    model: GPT
+    optimizer: torch.optim.Optimizer
+    stored: dict
+    """The configuration as the run's files store it."""
+    step: int = 0
+    best: tuple[float, int] = (math.inf, -1)
+    """(best validation MSE, its step)."""
+
+    @property
+    def last(self) -> Path:
+        return self.out / "last.pt"
+
+    @property
+    def log(self) -> Path:
+        return self.out / "log.jsonl"
+
+    def resume(self) -> dict | None:
+        """Restore `last.pt`; the final record if the run had finished."""
+        ckpt = load_checkpoint(self.last)
+        if not _same_run(ckpt["train_config"], asdict(self.cfg), self.out):
+            raise TrainingError(
+                f"{self.last}: this directory holds a run with another configuration; "
+                "choose another output directory or delete it"
+            )
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.step, self.best = ckpt["step"], tuple(ckpt["best"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if not ckpt.get("done"):
+            return None
+        # finished: nothing to train (delete the directory to train again)
+        if self.world.main and not (self.out / "record.json").exists():
+            _write_record(self.out, ckpt["record"])
+        return ckpt["record"]
+
+    def checkpoint(self, path: Path, done: bool = False, record: dict | None = None) -> None:
+        if self.world.main:
+            save_checkpoint(
+                path,
+                {
+                    "train_config": self.stored,
+                    "model_config": asdict(self.model.config),
+                    "head": self.model.head_kind,
+                    "model": self.model.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
+                    "step": self.step,
+                    "best": list(self.best),
+                    "rng": {"torch": torch.get_rng_state()},
+                    "data_position": {"step": self.step, "batches": "numpy default_rng([seed, step])"},
+                    "done": done,
+                    "record": record,
+                },
+            )
+
+    def loop(self, train_set: WindowDataset, val_set: WindowDataset, progress: bool) -> dict:
+        """Train from the current step to the last; validate, log and checkpoint on the way."""
+        cfg, world, model, optimizer = self.cfg, self.world, self.model, self.optimizer
+        if world.main:
+            _truncate_log(self.log, self.step)
+        net = model if world.size == 1 else torch.nn.parallel.DistributedDataParallel(model)
+        if cfg.compile:
+            net = torch.compile(net)
+        autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=world.device.type == "cuda")
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=cfg.name, disable=not (progress and world.main))
+        t0, samples = time.perf_counter(), 0
+        wall0 = time.perf_counter() - _wall(self.log)  # a resumed run's clock goes on
+        model.train()
+        while self.step < cfg.steps:
+            step = self.step
+            torch.manual_seed(cfg.seed * 1_000_003 + step * 1009 + world.rank)  # dropout: a function of the step
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(cfg, step)
+            obs, tgt = (
+                torch.from_numpy(a).to(world.device, non_blocking=True)
+                for a in train_set.batch(batch_indices(cfg, step, len(train_set), world))
+            )
+            with autocast:
+                loss, mse = loss_fn(net, model.normalise, cfg, obs, tgt)
+            if not torch.isfinite(loss):
+                raise TrainingError(
+                    f"{cfg.name}: loss is {loss.item()} at step {step}; the last good "
+                    f"checkpoint is {self.last if self.last.exists() else '(none yet)'}"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            self.step = step = step + 1
+            samples += cfg.batch_size
+            bar.update(1)
+            record = None
+            if step % cfg.val_interval == 0 or step == cfg.steps:
+                val = validate(model, cfg, val_set, world) if world.main else math.nan
+                record = {"val_mse": val}
+                if world.main and val < self.best[0]:
+                    self.best = (val, step)
+                    self.checkpoint(self.out / "best.pt")
+            if step % cfg.log_interval == 0 or record is not None:
+                elapsed = time.perf_counter() - t0
+                line = {
+                    "step": step,
+                    "train_loss": loss.item(),
+                    "train_mse": mse.item(),
+                    "lr": learning_rate(cfg, step - 1),
+                    "samples_per_s": samples / max(elapsed, 1e-9),
+                    "wall_s": time.perf_counter() - wall0,
+                    **(record or {}),
+                }
+                if world.main:
+                    with open(self.log, "a") as f:
+                        f.write(json.dumps(line) + "\n")
+                    bar.set_postfix(
+                        loss=f"{line['train_loss']:.4g}", **({"val": f"{record['val_mse']:.4g}"} if record else {})
+                    )
+                t0, samples = time.perf_counter(), 0
+            if step % cfg.checkpoint_interval == 0 and step < cfg.steps:
+                self.checkpoint(self.last)
+        bar.close()
+        final = {
+            "run": cfg.name,
+            "steps": self.step,
+            "best_val_mse": self.best[0],
+            "best_step": self.best[1],
+            "parameters": model.n_params(),
+            "wall_s": _wall(self.log),
+        }
+        self.checkpoint(self.last, done=True, record=final)
+        if world.main:
+            _write_record(self.out, final)
+        return final
+
+
+def _stored(cfg: TrainConfig, out: Path) -> dict:
+    """The configuration as a run stores it: `init` relative to the run's directory, so that a runs
+    tree that moves (a copied checkout, another machine) still recognises its runs."""
+    config = asdict(cfg)
+    if cfg.init:
+        config["init"] = os.path.relpath(Path(cfg.init).resolve(), out.resolve())
+    return config
+
+
+def _same_run(stored: dict, current: dict, out: Path) -> bool:
+    """The same configuration, `init` compared as the file it names: a stored one relative to the
+    run's directory `out` (absolute in runs stored before that), the current one as given."""
+    defaults = asdict(TrainConfig(regime="pretrain"))  # fields added since a run was stored: their defaults
+
+    def normal(config: dict, base: Path) -> dict:
+        init = config.get("init")
+        return {**defaults, **config, "init": str((base / init).resolve()) if init else None}
+
+    return normal(stored, out) == normal(current, Path.cwd())
+
+
+def _write_record(out: Path, record: dict) -> None:
+    """The run's completion marker (a Make target)."""
+    write_json(out / "record.json", record, indent=2)
+
+
+def _with_config(model: GPT, config) -> GPT:
+    new = GPT(config, model.head_kind)
+    new.load_state_dict(model.state_dict())
+    return new
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log lines past the step we resume from, so the log reads as one uninterrupted run."""
+    if path.exists():
+        write_text(path, "".join(json.dumps(line) + "\n" for line in read_jsonl(path) if line["step"] <= step))
+
+
+def _wall(log_path: Path) -> float:
+    lines = read_jsonl(log_path) if log_path.exists() else []
+    return lines[-1]["wall_s"] if lines else 0.0

@@ -1,0 +1,154 @@
+"""A MoCapAct-layout rollout directory (ours, 237 columns, or the released 2868-column one) for the GPT.
+
+Describes clips, snippets and episodes from the metric arrays (as MoCapAct's `ExpertDataset` does),
+reads `clip_splits/`-style split files and counts 32-step windows (docs/mocapact-layout.md).
+Torch-free on purpose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hmg.mocapact import h5
+from hmg.mocapact.h5 import DataError
+from hmg.mocapact.layout import ACT_DIM, CONTEXT, OBS_DIM, SNIPPET_MAX
+
+UPSAMPLING_MULTIPLIER = 10  # MoCapAct's clip-length up-sampling: int(SNIPPET_MAX / length x 10)
+
+
+@dataclass(frozen=True)
+class SnippetInfo:
+    name: str
+    start: int
+    end: int
+    n_start: int
+    lengths: tuple[int, ...]  # T of each episode: n_start start-rollouts, then the RSI rollouts
+
+    @property
+    def n_rsi(self) -> int:
+        return len(self.lengths) - self.n_start
+
+    @property
+    def upsampling_weight(self) -> int:
+        """How often each window is repeated under MoCapAct's `--clip_len_upsampling`."""
+        return int(SNIPPET_MAX / (self.end - self.start) * UPSAMPLING_MULTIPLIER)
+
+    def episodes(self, fraction: float = 1.0) -> list[int]:
+        """round(fraction · (S+R)) rollouts (at least one), shared between the first start-rollouts and
+        the first RSI rollouts in proportion S : R. Counting over S+R keeps the ablation's ¼ and ½
+        distinct even for S = R = 2 (1 and 2 rollouts), where per-kind rounding would give 1+1 for both."""
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"fraction is {fraction}, expected 0 < fraction <= 1")
+        total = self.n_start + self.n_rsi
+        half_up = lambda x: math.floor(round(x, 9) + 0.5)  # noqa: E731 - round: 0.1·30 is 3.0000000000000004
+        keep = max(1, half_up(fraction * total))
+        n_start = min(self.n_start, max(1 if self.n_start else 0, half_up(keep * self.n_start / total)))
+        n_rsi = min(self.n_rsi, keep - n_start)
+        return list(range(n_start)) + list(range(self.n_start, self.n_start + n_rsi))
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    clip_id: str
+    path: Path
+    proprio_dim: int | None  # width of `proprioceptive`; None when episodes were not checked
+    snippets: tuple[SnippetInfo, ...]
+
+
+def n_windows(length: int) -> int:
+    """Start indices s ∈ [0, T−32] of an episode with T actions (none when T < 32)."""
+    return max(length - CONTEXT + 1, 0)
+
+
+def clip_files(data_dir: str | Path) -> list[Path]:
+    """The `*.hdf5` clip files of a directory (a write in progress has another suffix, never listed)."""
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise DataError(f"{data_dir}: directory does not exist, expected MoCapAct rollout files <clip_id>.hdf5")
+    files = sorted(p for p in data_dir.glob("*.hdf5") if p.is_file())
+    if not files:
+        raise DataError(f"{data_dir}: no *.hdf5 clip files, expected MoCapAct rollout files <clip_id>.hdf5")
+    return files
+
+
+def describe_clip(path: str | Path, check_episodes: bool = True) -> ClipInfo:
+    """Snippets and episode lengths of one clip file; with `check_episodes`, also every episode's
+    dataset shapes (metadata only, no array data read)."""
+    path = Path(path)
+    with h5.open_clip(path) as f:
+        n_start, n_rsi = h5.rollout_counts(f, path)
+        columns = h5.read_gpt_columns(f, path)
+        snippets, widths = [], set()
+        for name in h5.snippet_names(f, path):
+            lengths = h5.episode_lengths(f, path, name, n_start, n_rsi)
+            if check_episodes:
+                widths |= {h5.check_episode(f, path, name, i, T, columns) for i, T in enumerate(lengths)}
+            start, end = h5.parse_snippet(name, path.stem)
+            snippets.append(SnippetInfo(name, start, end, n_start, tuple(int(T) for T in lengths)))
+    if len(widths) > 1:
+        raise DataError(f"{path}: episodes have proprioceptive widths {sorted(widths)}, expected one width")
+    return ClipInfo(path.stem, path, widths.pop() if widths else None, tuple(snippets))
+
+
+def describe(data_dir: str | Path, clips: list[str] | None = None, check_episodes: bool = True) -> list[ClipInfo]:
+    """Describe the given clips (default: every clip file in `data_dir`)."""
+    paths = clip_files(data_dir) if clips is None else [Path(data_dir) / f"{c}.hdf5" for c in clips]
+    return [describe_clip(p, check_episodes) for p in paths]
+
+
+def clip_frames(data_dir: str | Path, clips: list[str] | None = None) -> dict[str, int]:
+    """Clip id -> number of frames of its clip (the last snippet's end frame + 1)."""
+    return {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data_dir, clips, check_episodes=False)}
+
+
+def read_episode(path: str | Path, snippet: str, episode: int) -> tuple[np.ndarray, np.ndarray]:
+    """Raw GPT observations (T+1, 206) and mean actions (T, 56), float32, of `<snippet>/<episode>`,
+    columns chosen through the file's own `observable_indices` (so any layout works)."""
+    with h5.open_clip(path) as f:
+        n_start, n_rsi = h5.rollout_counts(f, path)
+        lengths = h5.episode_lengths(f, path, snippet, n_start, n_rsi)
+        if not 0 <= episode < len(lengths):
+            raise h5.bad(path, f"{snippet}/{episode}", f"does not exist, expected 0 <= episode < {len(lengths)}")
+        return h5.read_episode_arrays(f, path, snippet, episode, int(lengths[episode]), h5.read_gpt_columns(f, path))
+
+
+def read_split(data_dir: str | Path, split: str, splits_dir: str | Path | None = None) -> list[str]:
+    """Clip ids of `<split>_clips.txt`, from `<data_dir>/clip_splits/` if it has one, else `splits_dir`.
+
+    One id per line; blank lines are skipped and the last line counts without a final newline (unlike
+    MoCapAct's shell loop). Every clip must have a file in `data_dir`.
+    """
+    candidates = [Path(data_dir) / "clip_splits"] + ([Path(splits_dir)] if splits_dir is not None else [])
+    found = [d / f"{split}_clips.txt" for d in candidates if (d / f"{split}_clips.txt").is_file()]
+    if not found:
+        raise DataError(f"{split}_clips.txt: not found in {', '.join(map(str, candidates))}, expected a split file")
+    split_file = found[0]
+    clips = [line.strip() for line in split_file.read_text().splitlines() if line.strip()]
+    if not clips or len(set(clips)) != len(clips):
+        raise DataError(
+            f"{split_file}: expected distinct clip ids, one per line, got {len(clips)} lines "
+            f"with {len(set(clips))} distinct"
+        )
+    for clip in clips:
+        if not (Path(data_dir) / f"{clip}.hdf5").is_file():
+            raise DataError(f"{split_file}: names clip '{clip}', but {Path(data_dir) / clip}.hdf5 does not exist")
+    return clips
+
+
+def summary(infos: list[ClipInfo]) -> dict:
+    """Counts of a described dataset; `windows` are 32-step windows without up-sampling."""
+    lengths = [T for c in infos for s in c.snippets for T in s.lengths]
+    return {
+        "clips": len(infos),
+        "snippets": sum(len(c.snippets) for c in infos),
+        "episodes": len(lengths),
+        "transitions": int(sum(lengths)),
+        "windows": int(sum(n_windows(T) for T in lengths)),
+        "obs_dim": OBS_DIM,
+        "act_dim": ACT_DIM,
+        "proprio_dims": sorted({c.proprio_dim for c in infos if c.proprio_dim is not None}),
+    }
