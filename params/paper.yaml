@@ -4,7 +4,7 @@
 scale: paper
 data:
   mocapact_dir: null
-# MoCapAct's GPT and recipe (reference/mocapact.md §3): 8 layers, 8 heads, width 768, context 32,
+# MoCapAct's GPT and recipe (docs/protocols.md): 8 layers, 8 heads, width 768, context 32,
 # dropout 0.1, batch 256, AdamW (0.9, 0.95), weight decay 0.1, clip 1.0, no schedule, validation every
 # 50 k steps. The paper pretrains for 2 M steps at lr 3e-6 and fine-tunes for 400 k steps at 3e-7.
 train:

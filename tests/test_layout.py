@@ -131,3 +131,12 @@ def test_no_module_has_its_own_main():
     for path in PACKAGE.rglob("*.py"):
         if path.name != "__main__.py":
             assert '__name__ == "__main__"' not in path.read_text(), path
+
+
+def test_the_data_format_loads_neither_torch_nor_mujoco():
+    code = (
+        "import sys, hmg.mocapact.cache, hmg.mocapact.dataset, hmg.mocapact.h5; "
+        "print(sorted(m for m in ('torch', 'mujoco', 'dm_control') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]"

@@ -42,7 +42,7 @@ from hmg.sim.humanoid import Humanoid
 from hmg.sim.quality import quality
 from hmg.sim.tracking import Tracked, run_episode, track
 
-log = logging.getLogger("hmg.collect")
+log = logging.getLogger(__name__)
 RSI_MIN_STEPS = 30
 MAX_RESAMPLES = 4
 SETS = ("small", "large")
