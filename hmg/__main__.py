@@ -66,10 +66,13 @@ def data(args) -> int:
 
 def locomotion(args) -> int:
     from hmg.sim import collect  # noqa: PLC0415
+    from hmg.sim.expert import STEPPING_EXPERTS  # noqa: PLC0415
     from hmg.sim.quality import expert_quality_table  # noqa: PLC0415
 
     params = load_params(args.scale)
     paths = RunPaths.for_scale(params.scale, args.runs)
+    if args.expert not in ("shipped", *STEPPING_EXPERTS):
+        raise ValueError(f"--expert {args.expert!r}: expected shipped or one of {sorted(STEPPING_EXPERTS)}")
     if args.rollouts < 1:
         raise ValueError(f"--rollouts: expected at least 1, got {args.rollouts}")
     unknown = [f for f in args.families if f not in FAMILIES]
@@ -187,8 +190,6 @@ def bench(args) -> int:
 
 # -- the parser ------------------------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
-    from hmg.sim.expert import STEPPING_EXPERTS  # noqa: PLC0415 (its names are the --expert choices)
-
     top = argparse.ArgumentParser(prog="python -m hmg", description=__doc__.split("\n\n")[0])
     verbs = top.add_subparsers(dest="verb", required=True, metavar="VERB")
 
@@ -216,10 +217,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rollouts", type=int, default=8, help="noisy 10-s rollouts per behaviour (default: 8)")
     p.add_argument(
         "--expert",
-        choices=("shipped", *STEPPING_EXPERTS),
         default="shipped",
-        help="the stepping expert on every family (default: each family's shipped one; another "
-        "one writes locomotion_quality_<expert>)",
+        help="shipped (each family's own, the default) or a stepping expert of "
+        "hmg.sim.expert.STEPPING_EXPERTS on every family (it writes locomotion_quality_<expert>)",
     )
     p = verb(inspect, "check a MoCapAct-layout directory and count its clips, snippets, episodes and windows")
     p.add_argument("data_dir", help="a directory of MoCapAct-layout clip files")

@@ -372,7 +372,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = 
             continue
         kind = str(f.type).split(" ")[0]
         default = f.default if f.default is not dataclasses.MISSING else None
-        help_text = f"{docs.get(f.name, f.name)} (default: {default})"
+        help_text = f"{docs.get(f.name, f.name)} (default: the params file's value, else {default})"
         option = f"--{f.name.replace('_', '-')}"
         if kind.startswith("tuple"):
             parser.add_argument(

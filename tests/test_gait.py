@@ -251,6 +251,8 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     measure = ["locomotion", "--scale", "smoke", "--runs", str(tmp_path), "--rollouts", "1", "--families"]
     assert main([*measure, "moonwalk"]) == 2
     assert "unknown ['moonwalk']" in capsys.readouterr().err
+    assert main([*measure, "march", "--expert", "nobody"]) == 2
+    assert "--expert 'nobody'" in capsys.readouterr().err
     assert main([*measure, "march"]) == 0
     figures = tmp_path / "smoke" / "figures"
     table = (figures / "locomotion_quality.md").read_text()
