@@ -20,7 +20,6 @@ from hmg.config import (
     RolloutConfig,
     TrainConfig,
     add_arguments,
-    build_config,
     load_params,
 )
 from hmg.paths import RunPaths
@@ -115,18 +114,11 @@ def train(args) -> int:
 
 
 def evaluate(args) -> int:
-    import numpy as np  # noqa: PLC0415
-
-    from hmg.evaluate import records, rollout  # noqa: PLC0415
+    from hmg.evaluate import metrics, records, rollout  # noqa: PLC0415
     from hmg.mocapact.dataset import clip_frames, read_split  # noqa: PLC0415
-    from hmg.mocapact.layout import CONTROL_TIMESTEP  # noqa: PLC0415
 
     params = load_params(args.scale)
-    cfg = build_config(
-        RolloutConfig,
-        {**dataclasses.asdict(params.rollout), **_overrides(args, args.config_fields)},
-        "the command line",
-    )
+    cfg = params.rollout_config(**_overrides(args, args.config_fields))
     paths = RunPaths.for_scale(params.scale, args.runs)
     data_dir = paths.dataset("large")
     names = read_split(data_dir, args.split)
@@ -139,13 +131,12 @@ def evaluate(args) -> int:
     records.save_records(
         recs, out, {"model": name, "split": args.split, "seed": cfg.seed}, config=dataclasses.asdict(cfg)
     )
-    lengths_s = np.array([r["length"] for r in recs]) * CONTROL_TIMESTEP
     print(
         json.dumps(
             {
                 "out": str(out),
                 "episodes": len(recs),
-                "mean_length_s": float(lengths_s.mean()),
+                "mean_length_s": float(metrics.seconds(recs).mean()),
                 "fell": int(sum(r["fell"] for r in recs)),
             }
         )

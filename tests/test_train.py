@@ -22,6 +22,9 @@ TINY = (
 ).split()
 
 
+FINETUNE = "--steps 20 --data small --lr 3e-4 --freeze all-but-last-1".split()
+
+
 def run(paths, regime, *args):
     return main(["train", regime, "--scale", "smoke", "--runs", str(paths.root.parent), *TINY, *args])
 
@@ -42,25 +45,7 @@ def test_three_regimes(tiny_runs, tmp_path):
     paths, _ = tiny_runs
     out = tmp_path / "models"
     assert run(paths, "pretrain", "--steps", "20", "--data", "large", "--out", str(out / "pre")) == 0
-    assert (
-        run(
-            paths,
-            "finetune",
-            "--steps",
-            "20",
-            "--data",
-            "small",
-            "--init",
-            str(out / "pre"),
-            "--lr",
-            "3e-4",
-            "--freeze",
-            "all-but-last-1",
-            "--out",
-            str(out / "hmg"),
-        )
-        == 0
-    )
+    assert run(paths, "finetune", *FINETUNE, "--init", str(out / "pre"), "--out", str(out / "hmg")) == 0
     assert run(paths, "scratch", "--steps", "20", "--data", "small", "--fraction", "0.5", "--out", str(out / "s")) == 0
     pre, hmg = (
         torch.load(out / "pre" / "best.pt", weights_only=False),
@@ -90,25 +75,7 @@ def test_three_regimes(tiny_runs, tmp_path):
     moved = tmp_path / "moved"
     shutil.move(out, moved)
     mtime = (moved / "hmg" / "last.pt").stat().st_mtime_ns
-    assert (
-        run(
-            paths,
-            "finetune",
-            "--steps",
-            "20",
-            "--data",
-            "small",
-            "--init",
-            str(moved / "pre"),
-            "--lr",
-            "3e-4",
-            "--freeze",
-            "all-but-last-1",
-            "--out",
-            str(moved / "hmg"),
-        )
-        == 0
-    )
+    assert run(paths, "finetune", *FINETUNE, "--init", str(moved / "pre"), "--out", str(moved / "hmg")) == 0
     assert (moved / "hmg" / "last.pt").stat().st_mtime_ns == mtime
 
 

@@ -13,6 +13,7 @@ import time
 
 import mujoco
 import numpy as np
+from scipy.linalg import solve_discrete_are
 
 from hmg.sim import clips
 from hmg.sim.balance import Statics
@@ -59,8 +60,6 @@ def bench_collection(seconds: float = 10.0) -> dict:
 def bench_stepping_expert(family: str = "side_step", knots: int = 8) -> dict:
     """CPU seconds to build one stepping behaviour's expert (`collect.track`), and the Riccati solve
     on `knots` of its gain knots by doubling and by QZ."""
-    from scipy.linalg import solve_discrete_are  # noqa: PLC0415
-
     h = Humanoid()
     statics = Statics(h)
     standing = build_standing(h)

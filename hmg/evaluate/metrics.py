@@ -14,8 +14,10 @@ Conventions (stated in every table that uses them):
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import scipy.linalg
 import torch
+from scipy.stats import t as student_t
 
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
 
@@ -237,30 +239,31 @@ def permutation_p(a, b, n: int = 10_000, seed: int = 0) -> float:
 
 def mean_and_interval_over_seeds(per_seed, level: float = 0.95) -> tuple[float, float]:
     """Mean over seeds and the half-width of its t interval (nan for a single seed)."""
-    from scipy import stats  # noqa: PLC0415
-
     x = np.asarray(per_seed, dtype=np.float64)
     if len(x) < 2:
         return float(x.mean()), float("nan")
-    return float(x.mean()), float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+    return float(x.mean()), float(student_t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+
+
+def seconds(records: list[dict]) -> np.ndarray:
+    """Episode lengths in seconds, prompt included."""
+    return np.array([r["length"] for r in records]) * CONTROL_TIMESTEP
 
 
 # -- tables ---------------------------------------------------------------------------------------------------
 def length_summary(records_by_model: dict[str, list[dict]], seed: int = 0):
     """Per model: episodes, mean episode length (s) with its bootstrap 95 % interval, share capped."""
-    import pandas as pd  # noqa: PLC0415
-
     rows = []
     for model, records in records_by_model.items():
-        seconds = np.array([r["length"] for r in records]) * CONTROL_TIMESTEP
-        lo, hi = bootstrap_ci(seconds, seed=seed)
+        lengths = seconds(records)
+        lo, hi = bootstrap_ci(lengths, seed=seed)
         rows.append(
             {
                 "model": model,
                 "episodes": len(records),
-                "mean length (s)": seconds.mean(),
+                "mean length (s)": lengths.mean(),
                 "95% CI": f"[{lo:.2f}, {hi:.2f}]",
-                "median (s)": float(np.median(seconds)),
+                "median (s)": float(np.median(lengths)),
                 "reached the cap": float(np.mean([r["capped"] for r in records])),
             }
         )
@@ -269,8 +272,6 @@ def length_summary(records_by_model: dict[str, list[dict]], seed: int = 0):
 
 def durability_table(records_by_model: dict[str, list[dict]], pairs: list[tuple[str, str]], margin_s: float = 6.0):
     """The paper's "Motion Generation Durability" table for (A, B) pairs."""
-    import pandas as pd  # noqa: PLC0415
-
     rows = []
     for a, b in pairs:
         d = durability(records_by_model[a], records_by_model[b], margin_s)
@@ -302,8 +303,6 @@ def prediction_scores(
     expert continuing after the same prompts). FID: bootstrap over episodes; ADE/FDE: bootstrap over
     episodes after cutting every model's episode to the common steps; DIV: mean ± 1.96 std/√20 over
     20 seeded replications."""
-    import pandas as pd  # noqa: PLC0415
-
     real_windows = observation_windows(real)
     real_features = gpt_features(feature_model, real_windows, layer)
     displacement_by_model = aligned_displacement({**records_by_model, "Real": real})

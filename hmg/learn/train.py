@@ -304,7 +304,8 @@ class Run:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
-            self.step = step = step + 1
+            self.step += 1
+            step = self.step
             samples += cfg.batch_size
             bar.update(1)
             record = None

@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from hmg.evaluate import metrics
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.train import train
@@ -58,7 +59,6 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
         config = json.loads((run / "config.json").read_text())
         completion = evaluate(run, val, paths.clips, paper, progress=False)
         standing = evaluate(run, every, paths.clips, pushed, progress=False)
-        seconds = np.array([r["length"] for r in completion]) * CONTROL_TIMESTEP
         rows.append(
             {
                 "regime": point["regime"],
@@ -72,7 +72,7 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
                 "final val MSE": [entry["val_mse"] for entry in log if "val_mse" in entry][-1],
                 "final train MSE": float(np.mean([entry["train_mse"] for entry in log[-5:]])),
                 "val episodes": len(completion),
-                "mean length (s)": seconds.mean(),
+                "mean length (s)": metrics.seconds(completion).mean(),
                 f"reached {paper.max_steps * CONTROL_TIMESTEP:g} s": float(np.mean([r["capped"] for r in completion])),
                 f"standing after {push:g} N·s": float(np.mean([not r["fell"] for r in standing])),
                 "training time (min)": record["wall_s"] / 60,

@@ -10,8 +10,8 @@ import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 
+from hmg.evaluate import metrics
 from hmg.io import read_jsonl
-from hmg.mocapact.layout import CONTROL_TIMESTEP
 
 matplotlib.use("Agg")  # the study writes its figures headless, in a notebook too
 
@@ -41,7 +41,7 @@ def episode_lengths(records_by_model: dict[str, list[dict]], title: str, cap_s: 
     """Box plots of episode length (s) per model, with every episode as a dot (the paper's Figs. 5-6)."""
     fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(records_by_model), 4))
     names = list(records_by_model)
-    seconds = [np.array([r["length"] for r in records_by_model[m]]) * CONTROL_TIMESTEP for m in names]
+    seconds = [metrics.seconds(records_by_model[m]) for m in names]
     ax.boxplot(seconds, showmeans=True, widths=0.5)
     ax.set_xticks(range(1, len(names) + 1), names)
     rng = np.random.default_rng(0)

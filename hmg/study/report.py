@@ -4,6 +4,7 @@ intervals (seeds, then episodes) and a permutation p-value."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
@@ -11,7 +12,7 @@ import pandas as pd
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
-from hmg.study.steps import MODELS, Study, interval, per_seed, pooled, seconds, stress_tables
+from hmg.study.steps import MODELS, Study, interval, per_seed, pooled, stress_tables
 
 # The paper's numbers (hmg-paper.tex): durability on its 63 validation clips, and its Table of scores.
 PAPER_DURABILITY = {"HMG": ("9 of 63", 8.630), "MoCapAct-Large": ("5 of 63", 8.082)}
@@ -100,7 +101,7 @@ class _Inputs:
     records: dict
     scores: pd.DataFrame | None
 
-    @property
+    @cached_property
     def present(self) -> list[str]:
         """The models with validation records, in the study's order."""
         return [n for n in MODELS if pooled(self.records, n, "val")]
@@ -180,7 +181,7 @@ def _paper_protocol(x: _Inputs) -> list[str]:
     for split in ("train", "val"):
         rows = []
         for n in ["expert", *present]:
-            groups = [seconds(recs) for recs in per_seed(x.records, n, split)]
+            groups = [metrics.seconds(recs) for recs in per_seed(x.records, n, split)]
             if not groups:
                 continue
             mean, lo, hi = interval(groups)
@@ -284,7 +285,7 @@ def _claims(x: _Inputs) -> _Claims:
     """The verdicts: the scores' claims, then each protocol's comparisons."""
     records, cfg, cap, present = x.records, x.study.config, x.study.params.cap_seconds, x.present
     claims = _Claims(records)
-    length, standing = seconds, metrics.survived
+    length, standing = metrics.seconds, metrics.survived
     pushes = [f"push{p:g}" for p in cfg.pushes]
     if x.scores_compare:
         scores = x.scores.set_index("model")
@@ -361,10 +362,10 @@ def _claims(x: _Inputs) -> _Claims:
         )
     ablation = ("HMG-quarter", "HMG-half", "MoCapAct-Small", "MoCapAct-Large")
     if set(ablation) <= set(present):
-        mean = {n: seconds(pooled(records, n, "val")).mean() for n in ablation}
+        mean = {n: metrics.seconds(pooled(records, n, "val")).mean() for n in ablation}
         p_small = {
             n: metrics.permutation_p(
-                seconds(pooled(records, n, "val")), seconds(pooled(records, "MoCapAct-Small", "val"))
+                metrics.seconds(pooled(records, n, "val")), metrics.seconds(pooled(records, "MoCapAct-Small", "val"))
             )
             for n in ("HMG-quarter", "HMG-half")
         }
@@ -377,7 +378,7 @@ def _claims(x: _Inputs) -> _Claims:
             all(lo < mean[n] <= hi for n in ("HMG-quarter", "HMG-half")),
         )
     if "MoCapAct-Small" in present:
-        beyond = np.mean(seconds(pooled(records, "MoCapAct-Small", "val")) > 5.0)
+        beyond = np.mean(metrics.seconds(pooled(records, "MoCapAct-Small", "val")) > 5.0)
         claims.add(
             "MoCapAct-Small cannot generate beyond about 5 s",
             "paper's, validation",

@@ -331,11 +331,6 @@ def per_seed(records: dict, name: str, condition: str) -> list[list[dict]]:
     ]
 
 
-def seconds(records: list[dict]) -> np.ndarray:
-    """Episode lengths in seconds, prompt included."""
-    return np.array([r["length"] for r in records]) * CONTROL_TIMESTEP
-
-
 def interval(groups) -> tuple[float, float, float]:
     """(mean over all values, 95 % interval resampling seeds then values) of per-seed value arrays."""
     values = np.concatenate(groups) if groups else np.array([])
@@ -346,7 +341,7 @@ def dataset_size_figure(study: Study, records: dict):
     """Mean episode length on validation behaviours against the share of Small (the paper's Fig. 4)."""
 
     def stats(name):
-        mean, lo, hi = interval([seconds(recs) for recs in per_seed(records, name, "val")])
+        mean, lo, hi = interval([metrics.seconds(recs) for recs in per_seed(records, name, "val")])
         return mean, (lo, hi)
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
@@ -437,7 +432,7 @@ def stress_tables(study: Study, records: dict, names) -> dict[str, pd.DataFrame]
             if not by_seed:
                 continue
             mean, lo, hi = interval([metrics.survived(recs) for recs in by_seed])
-            t_mean, t_lo, t_hi = interval([seconds(recs) for recs in by_seed])
+            t_mean, t_lo, t_hi = interval([metrics.seconds(recs) for recs in by_seed])
             rows.append(
                 {
                     "model": m,
