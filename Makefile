@@ -53,7 +53,8 @@ NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEE
 NB_SRC    := $(filter-out hmg/bench/% hmg/study/calibrate.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
-	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@
+	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@ \
+	    || { rm -f $(@D)/.$*.tmp.ipynb; exit 1; }
 $(NB_DIR)/01_data.ipynb: $(RUNS)/data/.done
 $(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb
 $(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb

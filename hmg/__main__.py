@@ -10,6 +10,7 @@ import dataclasses
 import json
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -27,18 +28,33 @@ from hmg.paths import RunPaths
 BAD_INPUT = 2
 
 
+class BadInput(Exception):
+    """A command line that cannot run; main prints it as one `error: ...` line."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise BadInput(f"{self.prog}: {message}")
+
+
 def _common(p: argparse.ArgumentParser, quiet: bool = True) -> None:
     p.add_argument(
-        "--scale", default="smoke", help="a scale (smoke, default, paper) or a params YAML file (default: smoke)"
+        "--scale",
+        default="smoke",
+        help="a scale (smoke, default, paper: params/<scale>.yaml) or a params file *.yaml; either way the runs "
+        "go to <runs>/<the file's scale:>/ (default: smoke)",
     )
     p.add_argument("--runs", default=None, help="root of the run directories (default: runs/)")
     if quiet:
         p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _overrides(args: argparse.Namespace, fields: list[str]) -> dict:
-    """The config fields given on the command line (those left at None come from the params file)."""
-    return {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
+def _overrides(args: argparse.Namespace, fields: list[str]) -> tuple[str, dict]:
+    """The config fields given on the command line (those left at None come from the params file), and
+    where they came from, for error messages."""
+    given = {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
+    options = ", ".join(f"--{f.replace('_', '-')}" for f in given)
+    return (f" with the command line's {options}" if given else ""), given
 
 
 # -- the verbs -------------------------------------------------------------------------------------------
@@ -76,7 +92,7 @@ def locomotion(args) -> int:
         raise ValueError(f"--rollouts: expected at least 1, got {args.rollouts}")
     unknown = [f for f in args.families if f not in FAMILIES]
     if unknown:
-        raise ValueError(f"--families: unknown {unknown}; expected some of {FAMILIES}")
+        raise ValueError(f"--families: unknown {unknown}, expected some of {', '.join(FAMILIES)}")
     params = dataclasses.replace(params, data=dataclasses.replace(params.data, quality_rollouts=args.rollouts))
     rows = collect.measure_candidates(params.data, tuple(args.families), paths, args.expert, not args.quiet)
     name = "locomotion_quality" + ("" if args.expert == "shipped" else f"_{args.expert}")
@@ -85,10 +101,13 @@ def locomotion(args) -> int:
 
 
 def inspect(args) -> int:
-    from hmg.mocapact.dataset import describe, summary  # noqa: PLC0415
+    from hmg.mocapact.dataset import check_values, describe, summary  # noqa: PLC0415
     from hmg.mocapact.layout import CONTEXT  # noqa: PLC0415
 
-    info = summary(describe(args.data_dir))
+    infos = describe(args.data_dir)
+    info = summary(infos)
+    if not args.no_values:
+        info["values_checked"] = check_values(infos)
     if args.json:
         print(json.dumps(info))
     else:
@@ -96,6 +115,7 @@ def inspect(args) -> int:
             f"{args.data_dir}: {info['clips']} clips, {info['snippets']} snippets, {info['episodes']} episodes, "
             f"{info['transitions']} transitions, {info['windows']} windows of {CONTEXT} steps; "
             f"obs {info['obs_dim']} of proprio {info['proprio_dims']}, act {info['act_dim']}"
+            + ("" if args.no_values else f"; {info['values_checked']} values read, all finite")
         )
     return 0
 
@@ -104,7 +124,8 @@ def train(args) -> int:
     from hmg.learn.train import train as train_run  # noqa: PLC0415
 
     params = load_params(args.scale)
-    cfg = params.train_config(args.regime, **_overrides(args, args.config_fields))
+    source, given = _overrides(args, args.config_fields)
+    cfg = params.train_config(args.regime, source, **given)
     paths = RunPaths.for_scale(params.scale, args.runs)
     out = Path(args.out) if args.out else paths.models / cfg.name
     record = train_run(cfg, out, paths, progress=not args.quiet)
@@ -115,22 +136,33 @@ def train(args) -> int:
 
 def evaluate(args) -> int:
     from hmg.evaluate import metrics, records, rollout  # noqa: PLC0415
+    from hmg.learn.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: PLC0415
     from hmg.mocapact.dataset import clip_frames, read_split  # noqa: PLC0415
 
     params = load_params(args.scale)
-    cfg = params.rollout_config(**_overrides(args, args.config_fields))
+    source, given = _overrides(args, args.config_fields)
+    cfg = params.rollout_config(source, **given)
+    protocol = args.protocol or f"cli-{args.split}"
+    if not re.fullmatch(r"[\w.]+(-[\w.]+)*", protocol) or re.fullmatch(r"train|val|long|push[\d.]+", protocol):
+        raise ValueError(
+            f"--protocol {protocol!r}: expected a name of letters, digits, _ . or - that is none of the "
+            "study's protocols (train, val, push<N>, long), so the study never overwrites the record"
+        )
     paths = RunPaths.for_scale(params.scale, args.runs)
     data_dir = paths.dataset("large")
     names = read_split(data_dir, args.split)
-    name = args.name or (Path(args.model).name if args.model else "expert")
+    run, training_seed = "expert", None
+    if args.model:
+        checkpoint = resolve_checkpoint(args.model)
+        run, training_seed = checkpoint.parent.name, load_checkpoint(checkpoint)["train_config"]["seed"]
     replays = rollout.plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None
     recs = rollout.evaluate(
         args.model, clip_frames(data_dir, names), paths.clips, cfg, progress=not args.quiet, episodes=replays
     )
-    out = Path(args.out) if args.out else paths.evaluation / f"{name}-s{cfg.seed}-{args.split}.npz"
-    records.save_records(
-        recs, out, {"model": name, "split": args.split, "seed": cfg.seed}, config=dataclasses.asdict(cfg)
-    )
+    out = Path(args.out) if args.out else records.record_path(paths.evaluation, run, protocol, cfg.seed)
+    made_by = {"model": args.name or run, "run": run, "training_seed": training_seed}
+    made_by |= {"protocol": protocol, "rollout_seed": cfg.seed, "split": args.split}
+    records.save_records(recs, out, made_by, config=dataclasses.asdict(cfg))
     print(
         json.dumps(
             {
@@ -181,8 +213,8 @@ def bench(args) -> int:
 
 # -- the parser ------------------------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(prog="python -m hmg", description=__doc__.split("\n\n")[0])
-    verbs = top.add_subparsers(dest="verb", required=True, metavar="VERB")
+    top = Parser(prog="python -m hmg", description=__doc__.split("\n\n")[0])
+    verbs = top.add_subparsers(dest="verb", required=True, metavar="VERB", parser_class=Parser)
 
     def verb(fn, help_text: str) -> argparse.ArgumentParser:
         p = verbs.add_parser(fn.__name__, help=help_text, description=help_text)
@@ -212,9 +244,18 @@ def parser() -> argparse.ArgumentParser:
         help="shipped (each family's own, the default) or a stepping expert of "
         "hmg.sim.expert.STEPPING_EXPERTS on every family (it writes locomotion_quality_<expert>)",
     )
-    p = verb(inspect, "check a MoCapAct-layout directory and count its clips, snippets, episodes and windows")
+    p = verb(
+        inspect,
+        "check a MoCapAct-layout directory (layout, shapes, finite values) and count its clips, snippets, "
+        "episodes and windows",
+    )
     p.add_argument("data_dir", help="a directory of MoCapAct-layout clip files")
     p.add_argument("--json", action="store_true", help="print one JSON line")
+    p.add_argument(
+        "--no-values",
+        action="store_true",
+        help="check the layout and shapes only, not that every observation and action the GPT reads is finite",
+    )
     p = verb(train, "train one run: pretrain, finetune or scratch (resumes a killed run)")
     p.add_argument(
         "regime",
@@ -232,8 +273,16 @@ def parser() -> argparse.ArgumentParser:
         help="a run directory or checkpoint with an action head; omitted: the expert continues after the prompt (Real)",
     )
     p.add_argument("--name", default=None, help="model name in the records (default: the run directory)")
+    p.add_argument(
+        "--protocol",
+        default=None,
+        help="the protocol's name in the record's file name <run>-<protocol>-r<rollout seed>.npz (default: "
+        "cli-<split>; the study's own, train, val, push<N> and long, are refused)",
+    )
     p.add_argument("--split", default="val", choices=("train", "val"), help="behaviours to evaluate on (default: val)")
-    p.add_argument("--out", default=None, help="the record file (default: runs/<scale>/evaluation/...)")
+    p.add_argument(
+        "--out", default=None, help="the record file (default: runs/<scale>/evaluation/<run>-<protocol>-r<seed>.npz)"
+    )
     p.add_argument(
         "--prompt",
         default="expert",
@@ -258,11 +307,12 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from hmg.learn.checkpoint import TrainingError  # noqa: PLC0415
 
-    args = parser().parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless told otherwise
     try:
+        args = parser().parse_args(argv)
         return args.run(args)
-    except (ValueError, FileNotFoundError, TrainingError) as e:  # DataError is a ValueError
-        print(f"error: {e}", file=sys.stderr)
+    except (BadInput, ValueError, FileNotFoundError, TrainingError) as e:  # DataError is a ValueError
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return BAD_INPUT
 
 

@@ -10,7 +10,10 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import re
 import textwrap
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +42,19 @@ IN_PLACE_FAMILIES = (
 # expert keeps >= 80 % of noisy rollouts up (params/<scale>.yaml lists them).
 LOCOMOTION_FAMILIES = ("march", "side_step", "turn", "walk", "march_gesture")
 FAMILIES = IN_PLACE_FAMILIES + LOCOMOTION_FAMILIES
+# GPT sizes (hmg.learn.model.PRESETS holds their shapes; a test keeps the two lists equal).
+GPT_PRESETS = ("nano", "micro", "mini", "paper")
+
+
+def require(*checks: tuple[bool, str]) -> None:
+    """Raise ValueError with the message of the first failed (condition, message) check."""
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
+
+
+def _distinct(values: tuple) -> bool:
+    return len(set(values)) == len(values)
 
 
 @dataclass(frozen=True)
@@ -72,15 +88,29 @@ class DataConfig:
 
     def __post_init__(self):
         unknown = [f for f in self.families if f not in FAMILIES]
-        if unknown:
-            raise ValueError(f"data.families: unknown {unknown}; expected some of {FAMILIES}")
-        if self.large_rollouts < self.small_rollouts or self.small_rollouts < 1:
-            raise ValueError(
-                "data: expected 1 <= small_rollouts <= large_rollouts, got "
-                f"{self.small_rollouts} and {self.large_rollouts}"
-            )
-        if not (0 < self.duration[0] <= self.duration[1]):
-            raise ValueError(f"data.duration: expected 0 < min <= max seconds, got {self.duration}")
+        require(
+            (not unknown, f"families: unknown {unknown}, expected some of {', '.join(FAMILIES)}"),
+            (
+                len(self.families) > 0 and _distinct(self.families),
+                f"families: {self.families}, expected distinct names",
+            ),
+            (self.train_per_family >= 1, f"train_per_family: {self.train_per_family}, expected >= 1"),
+            (self.val_per_family >= 1, f"val_per_family: {self.val_per_family}, expected >= 1"),
+            (0 < self.duration[0] <= self.duration[1], f"duration: {self.duration}, expected 0 < min <= max seconds"),
+            (
+                1 <= self.small_rollouts <= self.large_rollouts,
+                f"small_rollouts, large_rollouts: {self.small_rollouts}, {self.large_rollouts}, expected "
+                "1 <= small_rollouts <= large_rollouts",
+            ),
+            (self.noise >= 0, f"noise: {self.noise}, expected >= 0"),
+            (self.quality_rollouts >= 1, f"quality_rollouts: {self.quality_rollouts}, expected >= 1"),
+            (
+                self.locomotion_quality_rollouts >= 1,
+                f"locomotion_quality_rollouts: {self.locomotion_quality_rollouts}, expected >= 1",
+            ),
+            (self.seed >= 0, f"seed: {self.seed}, expected >= 0"),
+            (self.workers >= 1, f"workers: {self.workers}, expected >= 1"),
+        )
 
 
 REGIMES = ("pretrain", "finetune", "scratch")
@@ -147,24 +177,42 @@ class TrainConfig:
     """torch.compile the model (off on CPU by default)."""
 
     def __post_init__(self):
-        checks = [
-            (self.regime in REGIMES, f"regime {self.regime!r}: expected one of {REGIMES}"),
-            (self.loss in ("mse", "gaussian_nll"), f"loss {self.loss!r}: expected mse or gaussian_nll"),
-            (self.schedule in ("cosine", "constant"), f"schedule {self.schedule!r}: expected cosine or constant"),
-            (0 < self.fraction <= 1, f"fraction {self.fraction}: expected 0 < fraction <= 1"),
-            (self.steps > 0 and self.batch_size > 0, "steps and batch_size must be positive"),
-            (self.regime != "finetune" or self.init, "finetune needs --init (a pretraining run)"),
-            (self.regime == "finetune" or self.freeze == "none", "freeze applies to finetune only"),
-            (self.regime != "pretrain" or self.loss == "mse", "pretraining uses the mse loss"),
+        require(
+            (self.regime in REGIMES, f"regime: {self.regime!r}, expected one of {', '.join(REGIMES)}"),
+            (bool(self.data), "data: empty, expected small, large or a directory"),
+            (0 < self.fraction <= 1, f"fraction: {self.fraction}, expected 0 < fraction <= 1"),
+            (self.preset in GPT_PRESETS, f"preset: {self.preset!r}, expected one of {', '.join(GPT_PRESETS)}"),
+            (self.dropout is None or 0 <= self.dropout < 1, f"dropout: {self.dropout}, expected 0 <= dropout < 1"),
             (
                 self.context is None or (self.context > 0 and CONTEXT % self.context == 0),
-                f"context {self.context}: expected a divisor of the {CONTEXT}-step windows",
+                f"context: {self.context}, expected a divisor of the {CONTEXT}-step windows",
             ),
-            (self.regime != "finetune" or self.context is None, "finetune keeps the pretrained context"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+            (
+                re.fullmatch(r"none|trunk|all-but-last-\d+", self.freeze) is not None,
+                f"freeze: {self.freeze!r}, expected none, trunk or all-but-last-K",
+            ),
+            (self.loss in ("mse", "gaussian_nll"), f"loss: {self.loss!r}, expected mse or gaussian_nll"),
+            (self.schedule in ("cosine", "constant"), f"schedule: {self.schedule!r}, expected cosine or constant"),
+            (self.steps > 0, f"steps: {self.steps}, expected > 0"),
+            (self.batch_size > 0, f"batch_size: {self.batch_size}, expected > 0"),
+            (self.lr > 0, f"lr: {self.lr}, expected > 0"),
+            (self.warmup >= 0, f"warmup: {self.warmup}, expected >= 0"),
+            (0 <= self.min_lr_ratio <= 1, f"min_lr_ratio: {self.min_lr_ratio}, expected 0 <= ratio <= 1"),
+            (self.weight_decay >= 0, f"weight_decay: {self.weight_decay}, expected >= 0"),
+            (all(0 <= b < 1 for b in self.betas), f"betas: {self.betas}, expected two values in [0, 1)"),
+            (self.grad_clip > 0, f"grad_clip: {self.grad_clip}, expected > 0"),
+            (self.obs_var_floor >= 0, f"obs_var_floor: {self.obs_var_floor}, expected >= 0"),
+            *(
+                (getattr(self, k) > 0, f"{k}: {getattr(self, k)}, expected > 0")
+                for k in ("val_interval", "val_windows", "checkpoint_interval", "log_interval")
+            ),
+            (self.seed >= 0, f"seed: {self.seed}, expected >= 0"),
+            (self.threads >= 1, f"threads: {self.threads}, expected >= 1"),
+            (self.regime != "finetune" or bool(self.init), "init: missing, finetune needs --init (a pretraining run)"),
+            (self.regime == "finetune" or self.freeze == "none", f"freeze: {self.freeze!r} applies to finetune only"),
+            (self.regime != "pretrain" or self.loss == "mse", f"loss: {self.loss!r}, pretraining uses mse"),
+            (self.regime != "finetune" or self.context is None, "context: finetune keeps the pretrained context"),
+        )
 
     @property
     def head(self) -> str:
@@ -209,12 +257,20 @@ class RolloutConfig:
     """Processes over batches of episodes; results do not depend on it."""
 
     def __post_init__(self):
-        if self.start not in ("random", "clip_start"):
-            raise ValueError(f"start {self.start!r}: expected random or clip_start")
-        if not 0 < self.prompt_steps < self.max_steps:
-            raise ValueError(f"expected 0 < prompt_steps ({self.prompt_steps}) < max_steps ({self.max_steps})")
-        if self.noise < 0 or self.push < 0:
-            raise ValueError(f"noise ({self.noise}) and push ({self.push}) must be >= 0")
+        require(
+            (self.episodes_per_clip >= 1, f"episodes_per_clip: {self.episodes_per_clip}, expected >= 1"),
+            (
+                0 < self.prompt_steps < self.max_steps,
+                f"prompt_steps, max_steps: {self.prompt_steps}, {self.max_steps}, "
+                "expected 0 < prompt_steps < max_steps",
+            ),
+            (self.start in ("random", "clip_start"), f"start: {self.start!r}, expected random or clip_start"),
+            (self.batch_size >= 1, f"batch_size: {self.batch_size}, expected >= 1"),
+            (self.noise >= 0, f"noise: {self.noise}, expected >= 0"),
+            (self.push >= 0, f"push: {self.push}, expected >= 0"),
+            (self.seed >= 0, f"seed: {self.seed}, expected >= 0"),
+            (self.workers >= 1, f"workers: {self.workers}, expected >= 1"),
+        )
 
 
 @dataclass(frozen=True)
@@ -246,6 +302,28 @@ class StudyConfig:
     continuation_seconds: float = 3.0
     """The continuation metric: joint error to the reference over this long after the prompt."""
 
+    def __post_init__(self):
+        require(
+            *(
+                (len(v) > 0 and _distinct(v) and min(v) >= 0, f"{k}: {v}, expected distinct seeds >= 0")
+                for k, v in (("seeds", self.seeds), ("ablation_seeds", self.ablation_seeds))
+            ),
+            (self.jobs >= 1, f"jobs: {self.jobs}, expected >= 1"),
+            *(
+                (getattr(self, k) >= 1, f"{k}: {getattr(self, k)}, expected >= 1")
+                for k in ("train_prompts", "val_prompts", "stress_prompts")
+            ),
+            (all(p > 0 for p in self.pushes), f"pushes: {self.pushes}, expected impulses > 0"),
+            (self.push_seconds > 0, f"push_seconds: {self.push_seconds}, expected > 0"),
+            (self.long_seconds >= 0, f"long_seconds: {self.long_seconds}, expected >= 0 (0: no long condition)"),
+            (self.long_noise >= 0, f"long_noise: {self.long_noise}, expected >= 0"),
+            (
+                len(self.long_splits) > 0 and set(self.long_splits) <= {"train", "val"},
+                f"long_splits: {self.long_splits}, expected some of train, val",
+            ),
+            (self.continuation_seconds > 0, f"continuation_seconds: {self.continuation_seconds}, expected > 0"),
+        )
+
 
 @dataclass(frozen=True)
 class CalibrationConfig:
@@ -261,12 +339,18 @@ class CalibrationConfig:
     """One training run each: a regime, a data set, and TrainConfig overrides (lr, dropout, steps, ...)."""
 
     def __post_init__(self):
-        incomplete = [p for p in self.points if not {"regime", "data"} <= set(p)]
-        if incomplete:
-            raise ValueError(f"calibration points {incomplete} need a regime and a data set")
+        require(
+            (self.jobs >= 1, f"jobs: {self.jobs}, expected >= 1"),
+            (self.push >= 0, f"push: {self.push}, expected >= 0"),
+            (self.prompts >= 1, f"prompts: {self.prompts}, expected >= 1"),
+        )
+        for i, point in enumerate(self.points):
+            require(({"regime", "data"} <= set(point), f"points[{i}]: {point}, expected a regime and a data set"))
+            check_section(TrainConfig, point, f"points[{i}]")
 
 
 TRAIN_SECTIONS = ("common", *REGIMES)
+SECTIONS = ("scale", "data", "train", "rollout", "study", "calibration")
 
 
 @dataclass(frozen=True)
@@ -278,20 +362,21 @@ class Params:
     """The YAML file they were read from (named in error messages)."""
     data: DataConfig = DataConfig()
     train: dict = dataclasses.field(default_factory=dict)
-    """train.common, train.pretrain, train.finetune, train.scratch: TrainConfig fields; `train_config`
-    combines them into one run's configuration."""
+    """train.common, train.pretrain, train.finetune, train.scratch: TrainConfig fields (checked when
+    loaded); `train_config` combines them into one run's configuration."""
     rollout: RolloutConfig = RolloutConfig()
     study: StudyConfig = StudyConfig()
     calibration: CalibrationConfig = CalibrationConfig()
 
-    def train_config(self, regime: str, **overrides) -> TrainConfig:
-        """train.common, then train.<regime>, then `overrides`."""
+    def train_config(self, regime: str, source: str = "", **overrides) -> TrainConfig:
+        """train.common, then train.<regime>, then `overrides` (from `source`, named in errors)."""
         values = {**self.train.get("common", {}), **self.train.get(regime, {}), **overrides, "regime": regime}
-        return build_config(TrainConfig, values, f"{self.path}: train")
+        return build_config(TrainConfig, values, f"{self.path}: train.{regime}{source}")
 
-    def rollout_config(self, **overrides) -> RolloutConfig:
-        """The scale's motion-completion settings, then `overrides`."""
-        return build_config(RolloutConfig, {**dataclasses.asdict(self.rollout), **overrides}, f"{self.path}: rollout")
+    def rollout_config(self, source: str = "", **overrides) -> RolloutConfig:
+        """The scale's motion-completion settings, then `overrides` (from `source`, named in errors)."""
+        values = {**dataclasses.asdict(self.rollout), **overrides}
+        return build_config(RolloutConfig, values, f"{self.path}: rollout{source}")
 
     @property
     def cap_seconds(self) -> float:
@@ -299,38 +384,124 @@ class Params:
         return self.rollout.max_steps * CONTROL_TIMESTEP
 
 
-def build_config(cls, section: dict, where: str):
-    """A config dataclass from a YAML section: unknown keys are an error naming `where`; lists become tuples."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(section) - set(names))
+def _expected(hint) -> str:
+    """A type hint in words, for error messages."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join("null" if a is type(None) else _expected(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_expected(args[0]).removeprefix('a ').removeprefix('an ')}s"
+        return f"a list of {len(args)} {_expected(args[0]).removeprefix('a ').removeprefix('an ')}s"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a mapping"}[hint]
+
+
+def _typed(value, hint):
+    """`value` as `hint` (lists become tuples, integers floats where a float is expected), or TypeError."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for a in (a for a in args if a is not type(None)):
+            try:
+                return _typed(value, a)
+            except TypeError:
+                pass
+        raise TypeError
+    if origin is tuple:
+        variadic = len(args) == 2 and args[1] is Ellipsis
+        if not isinstance(value, (list, tuple)) or (not variadic and len(value) != len(args)):
+            raise TypeError
+        return tuple(_typed(v, args[0] if variadic else a) for v, a in zip(value, args if not variadic else value))
+    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if hint is int and isinstance(value, bool):
+        raise TypeError
+    if not isinstance(value, hint):
+        raise TypeError
+    return value
+
+
+def _shown(value) -> str:
+    """A YAML value as it reads in the file, and why a number may have come out as text."""
+    if isinstance(value, str) and re.fullmatch(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+", value):
+        return f"{value!r} (text: YAML reads a number with an exponent as a float only with a dot, e.g. 1.0e-3)"
+    return repr(value)
+
+
+def check_section(cls, section, where: str) -> dict:
+    """The keys of a YAML section checked against the fields of `cls`: unknown keys and values of the
+    wrong type are a ValueError naming `where` (the file and section), the key and what was expected."""
+    if not isinstance(section, dict):
+        raise ValueError(f"{where}: {_shown(section)}, expected a mapping of {cls.__name__} keys")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in section if k not in names]
     if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; expected some of {sorted(names)}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
-    return cls(**values)
+        raise ValueError(f"{where}: unknown key {unknown[0]!r}, expected one of {', '.join(names)}")
+    values = {}
+    for key, value in section.items():
+        try:
+            values[key] = _typed(value, hints[key])
+        except TypeError:
+            raise ValueError(f"{where}: {key}: {_shown(value)}, expected {_expected(hints[key])}") from None
+    return values
+
+
+def build_config(cls, section, where: str):
+    """A config dataclass from a YAML section, every key and value checked (errors name `where`)."""
+    try:
+        return cls(**check_section(cls, section, where))
+    except ValueError as e:
+        raise ValueError(str(e) if str(e).startswith(where) else f"{where}: {e}") from None
+
+
+def params_file(scale_or_path: str) -> Path:
+    """`--scale`: a scale's name (params/<name>.yaml) or the path of a params file (*.yaml)."""
+    path = Path(scale_or_path)
+    scales = ", ".join(sorted(p.stem for p in PARAMS.glob("*.yaml")))
+    if path.suffix not in (".yaml", ".yml"):
+        if not re.fullmatch(r"[\w-]+", scale_or_path):
+            raise ValueError(f"--scale {scale_or_path!r}: expected a scale ({scales}) or a params file *.yaml")
+        path = PARAMS / f"{scale_or_path}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such params file (--scale takes a scale, {scales}, or a *.yaml file)")
+    return path
 
 
 def load_params(scale_or_path: str) -> Params:
-    """Parameters of a scale (`smoke`, `default`, `paper`) or of a YAML file."""
-    path = Path(scale_or_path)
-    if path.suffix not in (".yaml", ".yml"):
-        path = PARAMS / f"{scale_or_path}.yaml"
-    if not path.exists():
-        raise FileNotFoundError(
-            f"{path}: no such parameter file (scales: {sorted(p.stem for p in PARAMS.glob('*.yaml'))})"
-        )
-    raw = yaml.safe_load(path.read_text()) or {}
-    train = raw.get("train", {}) or {}
-    unknown = sorted(set(train) - set(TRAIN_SECTIONS))
+    """The parameters of a scale or of a params file, every section checked. Either way the runs live
+    under runs/<the file's `scale:`>; a scale's own file must carry its name."""
+    path = params_file(scale_or_path)
+    try:
+        with path.open() as stream:  # a stream, so that YAML's errors name the file
+            raw = yaml.safe_load(stream)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: not valid YAML: {' '.join(str(e).split())}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: {_shown(raw)}, expected a mapping with the sections {', '.join(SECTIONS)}")
+    unknown = [k for k in raw if k not in SECTIONS]
     if unknown:
-        raise ValueError(f"{path}: train: unknown sections {unknown}; expected {', '.join(TRAIN_SECTIONS)}")
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    for name, section in train.items():
-        unknown = sorted(set(section or {}) - fields)
-        if unknown:
-            raise ValueError(f"{path}: train.{name}: unknown keys {unknown}; expected some of {sorted(fields)}")
-    section = lambda name: raw.get(name, {}) or {}  # noqa: E731
+        raise ValueError(f"{path}: unknown section {unknown[0]!r}, expected some of {', '.join(SECTIONS)}")
+    scale = raw.get("scale")
+    if not (isinstance(scale, str) and re.fullmatch(r"[\w-]+", scale)):
+        raise ValueError(f"{path}: scale: {_shown(scale)}, expected a name of letters, digits, _ or - (the runs' root)")
+    if path.parent == PARAMS and path.stem != scale:
+        raise ValueError(f"{path}: scale: {scale!r}, expected {path.stem!r} (the file's own name)")
+    section = lambda name: {} if raw.get(name) is None else raw[name]  # noqa: E731
+    train = section("train")
+    if not isinstance(train, dict):
+        raise ValueError(f"{path}: train: {_shown(train)}, expected a mapping of {', '.join(TRAIN_SECTIONS)}")
+    unknown = [k for k in train if k not in TRAIN_SECTIONS]
+    if unknown:
+        raise ValueError(f"{path}: train: unknown section {unknown[0]!r}, expected some of {', '.join(TRAIN_SECTIONS)}")
+    train = {name: check_section(TrainConfig, value or {}, f"{path}: train.{name}") for name, value in train.items()}
+    for regime in REGIMES:  # ranges now, not when a run starts; a fine-tuning run's init comes at run time
+        values = {"init": "(at run time)"} if regime == "finetune" else {}
+        values |= {**train.get("common", {}), **train.get(regime, {}), "regime": regime}
+        build_config(TrainConfig, values, f"{path}: train.common + train.{regime}")
     return Params(
-        scale=raw.get("scale", path.stem),
+        scale=scale,
         path=str(path),
         data=build_config(DataConfig, section("data"), f"{path}: data"),
         train=train,

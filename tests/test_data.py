@@ -28,7 +28,7 @@ from hmg.__main__ import main
 from hmg.bench.data import bench_reading
 from hmg.mocapact import h5 as h5layout
 from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats
-from hmg.mocapact.dataset import DataError, SnippetInfo, describe, read_episode, read_split
+from hmg.mocapact.dataset import DataError, SnippetInfo, check_values, describe, read_episode, read_split
 from hmg.mocapact.h5 import write_dataset_metrics
 from hmg.mocapact.layout import CONTEXT
 
@@ -79,6 +79,7 @@ def test_inspect_json_agrees_with_what_was_written(dataset, copy, capsys):
         "obs_dim": 206,
         "act_dim": 56,
         "proprio_dims": [width],
+        "values_checked": TRANSITIONS * (206 + 56) + 12 * 206,  # every GPT observation row and action read
     }
     assert main(["inspect", str(directory)]) == 0
     assert "2 clips, 3 snippets, 12 episodes, 366 transitions, 69 windows" in capsys.readouterr().out
@@ -228,10 +229,14 @@ def _edit(path, edit):
         edit(f)
 
 
-def _fails(directory, *parts, inspect=True):
-    """The cache build and (when metadata shows the fault) `describe` stop with one message holding `parts`."""
-    calls = [lambda: build_cache(directory, directory.parent / "cache", progress=False)]
-    calls += [lambda: describe(directory)] if inspect else []
+def _fails(directory, *parts, metadata=True):
+    """The cache build, `check_values` (what `hmg inspect` runs) and, where the metadata shows the fault,
+    `describe` stop with one message holding `parts`."""
+    calls = [
+        lambda: build_cache(directory, directory.parent / "cache", progress=False),
+        lambda: check_values(describe(directory, check_episodes=False)),
+    ]
+    calls += [lambda: describe(directory)] if metadata else []
     for call in calls:
         with pytest.raises(DataError) as error:
             call()
@@ -300,7 +305,7 @@ def test_nan_and_inf_fail_the_cache_build(copy, key, value):
         row[columns[10] if key.startswith("obs") else 3] = value
         ds[7] = row
     at = f"row 7, column {columns[10]} (GPT dim 10)" if key.startswith("obs") else "index (7, 3)"
-    _fails(copy, f"{path}: key '{SNIP}/2/{key}' holds {value} at {at}, expected finite values", inspect=False)
+    _fails(copy, f"{path}: key '{SNIP}/2/{key}' holds {value} at {at}, expected finite values", metadata=False)
     describe(copy)  # metadata checks do not read values
 
 

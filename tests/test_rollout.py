@@ -1,6 +1,7 @@
 """Motion completion through the real entry points: falls, caps, prompts, determinism, bad input."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import torch
 from hmg.__main__ import main
 from hmg.config import RolloutConfig, TrainConfig
 from hmg.evaluate import rollout as R
-from hmg.evaluate.records import load_records, save_records
+from hmg.evaluate.records import load_meta, load_records, record_path, save_records
 from hmg.mocapact.dataset import clip_frames, describe, read_split
 
 FAST = (
@@ -77,11 +78,16 @@ def test_same_seed_same_records_whatever_the_process_count(setup, tmp_path):
         s = by_key(b)[key]
         assert (r["start"], r["length"], r["fell"]) == (s["start"], s["length"], s["fell"])
         np.testing.assert_allclose(r["joints"], s["joints"], atol=1e-5)
-    path = save_records(a, tmp_path / "eval" / "s-train.npz", {"model": "s", "split": "train", "seed": 0})
+    made_by = {"model": "s", "run": "s", "training_seed": 0, "protocol": "train", "rollout_seed": 0}
+    path = save_records(a, record_path(tmp_path / "eval", "s", "train", 0), made_by)
     loaded, meta = load_records(path)
-    assert meta["model"] == "s" and len(loaded) == len(a)
+    assert path.name == "s-train-r0.npz" and meta["model"] == "s" and len(loaded) == len(a)
     np.testing.assert_array_equal(loaded[3]["reference_joints"], a[3]["reference_joints"])
-    assert path.with_suffix(".csv").read_text().splitlines()[0].startswith("seed,split,model,clip")
+    header = path.with_suffix(".csv").read_text().splitlines()[0]
+    assert header.startswith("model,run,training_seed,protocol,rollout_seed,clip")
+    with pytest.raises(ValueError, match=r"record meta lacks \['run', 'training_seed'"):
+        save_records(a, tmp_path / "x.npz", {"model": "s", "protocol": "train", "rollout_seed": 0})
+    assert not (tmp_path / "x.npz").exists()
 
 
 def test_entry_point_and_bad_input(setup, tmp_path, capsys):
@@ -91,6 +97,18 @@ def test_entry_point_and_bad_input(setup, tmp_path, capsys):
     assert main([*args, "--model", str(out / "s"), "--split", "val", "--out", str(tmp_path / "e.npz")]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["episodes"] == 2 and (tmp_path / "e.csv").exists()
+    # The one naming rule: <model run>-<protocol>-r<rollout seed>, never a name the study writes.
+    assert main([*args, "--model", str(out / "s"), "--seed", "3"]) == 0
+    path = Path(json.loads(capsys.readouterr().out)["out"])
+    assert path == paths.evaluation / "s-cli-val-r3.npz"
+    assert {k: v for k, v in load_meta(path).items() if k != "config"} == {
+        "model": "s",
+        "run": "s",
+        "training_seed": 0,
+        "protocol": "cli-val",
+        "rollout_seed": 3,
+        "split": "val",
+    }
     assert main([*args, "--model", str(out / "p")]) == 2
     assert "needs an action head" in capsys.readouterr().err
     assert main([*args, "--model", str(tmp_path / "nothing")]) == 2
@@ -138,7 +156,7 @@ def test_perturbations_after_the_prompt(setup):
     pushed = R.evaluate(None, clips, paths.clips, RolloutConfig(**base, push=200.0), progress=False)
     assert all(r["fell"] for r in pushed)
     assert not any(r["fell"] for r in clean.values())
-    with pytest.raises(ValueError, match="must be >= 0"):
+    with pytest.raises(ValueError, match="push: -1.0, expected >= 0"):
         RolloutConfig(push=-1.0)
 
 

@@ -1,11 +1,10 @@
 """The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
 
 import pytest
-import yaml
 
 from hmg.__main__ import main
-from hmg.config import Params, StudyConfig, load_params
-from hmg.paths import PARAMS, RunPaths
+from hmg.config import Params, StudyConfig
+from hmg.paths import RunPaths
 from hmg.study import Study
 
 
@@ -19,18 +18,10 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     assert (paths.root / "calibration" / "datasmall-regimescratch-steps20" / "record.json").exists()
 
 
-def test_bad_study_and_calibration_sections(tmp_path, capsys):
-    smoke = yaml.safe_load((PARAMS / "smoke.yaml").read_text())
-    bad = tmp_path / "bad.yaml"
-    bad.write_text(yaml.safe_dump({**smoke, "study": {"seeds": [0], "sedes": [1]}}))
-    with pytest.raises(ValueError, match=r"bad.yaml: study: unknown keys \['sedes'\]"):
-        load_params(str(bad))
-    bad.write_text(yaml.safe_dump({**smoke, "calibration": {"jobs": 1, "pionts": []}}))
-    assert main(["calibrate", "--scale", str(bad)]) == 2
-    assert "calibration: unknown keys ['pionts']" in capsys.readouterr().err
-
-
 def test_seeds_per_model():
     s = Study(Params("smoke", study=StudyConfig(seeds=(0, 1, 2), ablation_seeds=(5,))), RunPaths.for_scale("smoke"))
     assert s.seeds_of("HMG") == (0, 1, 2) and s.seeds_of("MoCapAct-Small", [7]) == (7,)
     assert s.seeds_of("HMG-half") == s.seeds_of("Memoryless-Large") == (5,)
+    for bad in (3, [], [0, -1], ["0"], [True]):
+        with pytest.raises(ValueError, match="expected a list of training seeds"):
+            s.seeds_of("HMG", bad)

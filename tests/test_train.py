@@ -131,7 +131,7 @@ def test_bad_input(tiny_runs, tmp_path, capsys):
     assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", str(tmp_path / "none")) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     assert run(paths, "scratch", "--steps", "5", "--preset", "huge", "--out", str(tmp_path / "x")) == 2
-    assert "unknown GPT preset" in capsys.readouterr().err
+    assert "preset: 'huge'" in capsys.readouterr().err
     assert run(paths, "scratch", "--steps", "5", "--loss", "l1", "--out", str(tmp_path / "x")) == 2
     assert "loss" in capsys.readouterr().err
     # Fine-tuning needs a pretraining checkpoint whose normalisation fits the data.

@@ -25,15 +25,31 @@ def resolve_checkpoint(path: str | os.PathLike, name: str = "best.pt") -> Path:
     return p
 
 
+# What every checkpoint holds (hmg.learn.train writes them; the optimiser state rides along in last.pt).
+CHECKPOINT_KEYS = ("train_config", "model_config", "head", "model")
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    return torch.load(resolve_checkpoint(path), map_location="cpu", weights_only=False)
+    """A checkpoint's contents; a file that is not one is a TrainingError naming it."""
+    path = resolve_checkpoint(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch.load raises what the unpickler or the zip reader met
+        raise TrainingError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise TrainingError(f"{path}: checkpoint lacks {missing}, expected the keys {', '.join(CHECKPOINT_KEYS)}")
+    return ckpt
 
 
 def model_from_checkpoint(path: str | os.PathLike) -> GPT:
     """The GPT a checkpoint holds, built from its stored configuration and head."""
     ckpt = load_checkpoint(path)
-    model = GPT(GPTConfig(**ckpt["model_config"]), ckpt["head"])
-    model.load_state_dict(ckpt["model"])
+    try:
+        model = GPT(GPTConfig(**ckpt["model_config"]), ckpt["head"])
+        model.load_state_dict(ckpt["model"])
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise TrainingError(f"{resolve_checkpoint(path)}: weights do not fit its model_config: {e}") from None
     return model
 
 

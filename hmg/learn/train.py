@@ -39,8 +39,9 @@ from hmg.learn.checkpoint import (
     save_checkpoint,
 )
 from hmg.learn.model import GPT, preset
-from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats
+from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats, remove_made
 from hmg.mocapact.dataset import read_split
+from hmg.mocapact.h5 import DataError
 from hmg.paths import RunPaths
 
 GAUSSIAN_STD = 0.1  # MoCapAct's fixed policy std
@@ -140,9 +141,14 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
         torch.use_deterministic_algorithms(True)
     out = Path(out)
     data_dir = Path(cfg.data) if Path(cfg.data).is_dir() else paths.dataset(cfg.data)
-    train_set, val_set = datasets(cfg, data_dir, paths.cache, world, progress)
+    if not data_dir.is_dir():
+        raise DataError(
+            f"data: {cfg.data!r}: {data_dir} is not a directory, expected small or large (the scale's "
+            "collected sets, make data) or a MoCapAct-layout directory"
+        )
     torch.manual_seed(cfg.seed)  # initial weights (and a fine-tuned run's new head) follow the seed
-    model = initial_model(cfg, data_dir).to(world.device)
+    model = initial_model(cfg, data_dir).to(world.device)  # first: a bad --init fails before the cache is built
+    train_set, val_set = datasets(cfg, data_dir, paths.cache, world, progress)
     optimizer = model.optimizer(cfg.lr, cfg.weight_decay, cfg.betas)
     run = Run(cfg, out, world, model, optimizer, _stored(cfg, out))
     if run.last.exists():
@@ -177,8 +183,13 @@ def datasets(
     val_clips = read_split(data_dir, "val")
     target = "next_obs" if cfg.regime == "pretrain" else "actions"
     if world.main:  # one process builds the cache, the others then find it
-        build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=progress)
-        build_cache(data_dir, cache_dir, val_clips, 1.0, progress=progress)
+        made = []
+        try:
+            build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=progress, made=made)
+            build_cache(data_dir, cache_dir, val_clips, 1.0, progress=progress, made=made)
+        except DataError:  # a run refused for its data leaves no cache behind
+            remove_made(made)
+            raise
     if world.size > 1:
         dist.barrier()
     train_set = WindowDataset(

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 import shutil
 from pathlib import Path
 
@@ -49,11 +50,13 @@ def build_cache(
     clips: list[str] | None = None,
     fraction: float = 1.0,
     progress: bool = True,
+    made: list[Path] | None = None,
 ) -> Path:
     """Build (or reuse) the window cache of `clips` (default: all) at `fraction`; return its directory.
 
     The directory is `cache_dir/windows-<key>`, the key hashing the inputs (including each file's size
-    and mtime, so rewritten data gets a new cache). NaN/inf in the GPT columns or labels fail here.
+    and mtime, so rewritten data gets a new cache). NaN/inf in the GPT columns or labels fail here, and
+    leave nothing behind. `made` collects the directories this call created (`remove_made` undoes them).
     """
     data_dir, cache_dir = Path(data_dir), Path(cache_dir)
     infos = describe(data_dir, clips, check_episodes=False)
@@ -67,6 +70,9 @@ def build_cache(
     length = np.array([snippets[n][1].lengths[i] for n, i in episodes], dtype=np.int64)
     obs_offset = np.concatenate([[0], np.cumsum(length + 1)[:-1]]).astype(np.int64)
     act_offset = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64)
+    created = [p for p in reversed([cache_dir, *cache_dir.parents]) if not p.exists()]
+    if made is not None:
+        made.extend(created)
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = cache_dir / f".tmp-windows-{key}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -117,9 +123,25 @@ def build_cache(
             if not (final / "meta.json").is_file():
                 shutil.rmtree(final, ignore_errors=True)
                 tmp.rename(final)
+        if made is not None:
+            made.append(final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        remove_made(created)  # a failed first build leaves nothing behind
+        raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+def remove_made(made: list[Path]) -> None:
+    """Undo what `build_cache` calls created: their window caches, then the directories they made, where
+    nothing else has come into them since."""
+    for path in reversed(made):
+        if path.name.startswith("windows-"):
+            shutil.rmtree(path, ignore_errors=True)
+        elif path.is_dir() and not any(path.iterdir()):
+            path.rmdir()
 
 
 class WindowDataset:
@@ -185,7 +207,7 @@ def normalisation_stats(data_dir: str | Path, cache: str | Path | None = None) -
         try:
             with np.load(metrics, allow_pickle=True) as z:
                 stats = [np.asarray(z[k], dtype=np.float64) for k in ("proprio_mean", "proprio_var")]
-        except (OSError, ValueError, KeyError, EOFError) as e:
+        except (OSError, ValueError, KeyError, EOFError, pickle.UnpicklingError) as e:
             raise DataError(f"{metrics}: cannot read 'proprio_mean'/'proprio_var', expected an npz: {e}") from e
         for key, a in zip(("proprio_mean", "proprio_var"), stats):
             if a.shape != (info.proprio_dim,):

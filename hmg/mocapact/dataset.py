@@ -100,6 +100,20 @@ def describe(data_dir: str | Path, clips: list[str] | None = None, check_episode
     return [describe_clip(p, check_episodes) for p in paths]
 
 
+def check_values(infos: list[ClipInfo]) -> int:
+    """Read every episode's GPT columns and mean actions and stop at the first NaN/inf with its file,
+    key, row and column (as the window cache would, before any training). Returns the values read."""
+    checked = 0
+    for c in infos:
+        with h5.open_clip(c.path) as f:
+            columns = h5.read_gpt_columns(f, c.path)
+            for s in c.snippets:
+                for i, T in enumerate(s.lengths):
+                    obs, act = h5.read_episode_arrays(f, c.path, s.name, i, T, columns)
+                    checked += obs.size + act.size
+    return checked
+
+
 def clip_frames(data_dir: str | Path, clips: list[str] | None = None) -> dict[str, int]:
     """Clip id -> number of frames of its clip (the last snippet's end frame + 1)."""
     return {c.clip_id: max(s.end for s in c.snippets) + 1 for c in describe(data_dir, clips, check_episodes=False)}

@@ -6,6 +6,7 @@
     study.build_data(s)
 """
 
+from hmg.study.parameters import check_parameters
 from hmg.study.report import write_report
 from hmg.study.steps import (
     MAIN,
@@ -40,6 +41,7 @@ __all__ = [
     "ModelSpec",
     "Study",
     "build_data",
+    "check_parameters",
     "continuation_table",
     "dataset_size_figure",
     "episode_length_tables",

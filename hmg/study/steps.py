@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from hmg.config import Params, RolloutConfig, StudyConfig, TrainConfig, load_params, run_name
 from hmg.evaluate import metrics
-from hmg.evaluate.records import RAGGED, load_meta, load_records, save_records
+from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
 from hmg.evaluate.rollout import evaluate
 from hmg.io import save_figure, save_table
@@ -76,6 +76,12 @@ class Study:
 
     def seeds_of(self, name: str, seeds=None) -> tuple[int, ...]:
         """The training seeds of a model: the main ones (or `seeds`), or the ablations'."""
+        if seeds is not None and not (
+            isinstance(seeds, (list, tuple))
+            and seeds
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)
+        ):
+            raise ValueError(f"seeds: {seeds!r}, expected a list of training seeds >= 0, e.g. -y 'seeds: [0, 1]'")
         if name in MAIN:
             return tuple(seeds) if seeds is not None else self.config.seeds
         return self.config.ablation_seeds
@@ -101,6 +107,8 @@ class Study:
 
 def open_study(scale: str, runs: str | None = None) -> Study:
     """The study of a scale (or of a params file), its runs under `runs` (default: runs/)."""
+    if runs is not None and not isinstance(runs, (str, Path)):
+        raise ValueError(f"runs: {runs!r}, expected a directory (None: runs/)")
     params = load_params(scale)
     return Study(params, RunPaths.for_scale(params.scale, runs))
 
@@ -259,7 +267,10 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
     ]
     out = {}
     for name, seed, model in jobs:
-        path = paths.evaluation / f"{name}-s{seed}-{condition}.npz"
+        run = "expert" if model is None else model.name
+        path = record_path(paths.evaluation, run, condition, cfg.seed)
+        made_by = {"model": name, "run": run, "training_seed": None if model is None else seed}
+        made_by |= {"protocol": condition, "rollout_seed": cfg.seed}
         config = {
             "protocol": asdict(cfg),
             "trained": None if model is None else json.loads((model / "record.json").read_text()),
@@ -268,7 +279,7 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
             records = evaluate(model, clips, paths.clips, cfg, progress=progress, desc=f"{name} s{seed} {condition}")
             if keep is not None:
                 records = [{k: v for k, v in r.items() if k not in RAGGED or k in keep} for r in records]
-            save_records(records, path, {"model": name, "seed": seed, "condition": condition}, config)
+            save_records(records, path, made_by, config)
         out[(name, seed, condition)] = load_records(path)[0]
     return out
 
