@@ -9,6 +9,9 @@ RUNS     := runs/$(SCALE)
 ENV      := .venv/.installed
 # What the data depends on: the code that hmg.sim.collect fingerprints (GENERATING_CODE) and the params.
 DATA_SRC := hmg/config.py $(wildcard hmg/mocapact/*.py hmg/sim/*.py)
+ifeq ($(wildcard params/$(SCALE).yaml),)
+$(error SCALE=$(SCALE): no params/$(SCALE).yaml, expected one of $(basename $(notdir $(wildcard params/*.yaml))))
+endif
 export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 

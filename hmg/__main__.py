@@ -196,9 +196,15 @@ def bench(args) -> int:
     from hmg.bench.rollout import bench_rollout  # noqa: PLC0415
     from hmg.bench.simulation import bench_collection, bench_stepping_expert  # noqa: PLC0415
     from hmg.bench.train import bench_all_training  # noqa: PLC0415
-    from hmg.mocapact.dataset import clip_frames  # noqa: PLC0415
+    from hmg.learn.checkpoint import resolve_checkpoint  # noqa: PLC0415
+    from hmg.mocapact.dataset import clip_files, clip_frames  # noqa: PLC0415
 
+    if args.seconds <= 0 or args.threads < 1:
+        raise ValueError(f"--seconds {args.seconds} and --threads {args.threads}: expected > 0 and >= 1")
     data_dir = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
+    clip_files(data_dir)  # bad input fails before the first benchmark, not minutes into them
+    if args.policy:
+        resolve_checkpoint(args.policy)
     result = {
         "collection": bench_collection(args.seconds),
         "stepping_expert": bench_stepping_expert(),

@@ -334,6 +334,9 @@ CLI_CASES = [
     (["model", "--preset", "huge"], ["unknown GPT preset 'huge'"]),
     (["model", "--head", "tail"], ["unknown head 'tail'"]),
     (["inspect"], ["the following arguments are required: data_dir"]),
+    (["data", "--mocapact-dir", "/nonexistent"], ["/nonexistent/small: directory does not exist"]),
+    (["bench", "--seconds", "0"], ["--seconds 0.0"]),
+    (["bench", "--data", "/nonexistent"], ["/nonexistent: directory does not exist"]),
 ]
 
 
@@ -341,7 +344,7 @@ CLI_CASES = [
 def test_bad_command_line_values(tmp_path, capsys, argv, says):
     refused(
         capsys,
-        [*argv, *(["--runs", str(tmp_path)] if argv[:1] in (["train"], ["evaluate"]) else [])],
+        [*argv, *(["--runs", str(tmp_path)] if argv[:1] in (["train"], ["evaluate"], ["data"]) else [])],
         *says,
         watch=(tmp_path,),
     )
@@ -359,3 +362,25 @@ def test_a_bad_command_line_is_one_line_and_no_traceback_in_a_real_process(tmp_p
 
 def test_the_preset_names_are_the_model_presets():
     assert set(GPT_PRESETS) == set(PRESETS)
+
+
+def test_make_leaves_no_half_executed_notebook(tmp_path):
+    """A notebook that stops on bad input leaves neither its target nor its temporary file."""
+    notebooks = tmp_path / "smoke" / "notebooks"
+    proc = subprocess.run(
+        [
+            "make",
+            "-C",
+            str(ROOT),
+            f"RUNS={tmp_path / 'smoke'}",
+            "SCALE=smoke",
+            "SEEDS=x",
+            "-o",
+            str(notebooks / "02_pretrain.ipynb"),
+            str(notebooks / "03_models.ipynb"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode != 0 and "seeds: ['x'], expected a list of training seeds" in proc.stdout + proc.stderr
+    assert not any(notebooks.iterdir())
