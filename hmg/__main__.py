@@ -101,13 +101,15 @@ def locomotion(args) -> int:
 
 
 def inspect(args) -> int:
-    from hmg.mocapact.dataset import check_values, describe, summary  # noqa: PLC0415
+    from hmg.mocapact.dataset import inspect_directory, summary  # noqa: PLC0415
     from hmg.mocapact.layout import CONTEXT  # noqa: PLC0415
 
-    infos = describe(args.data_dir)
+    if args.workers < 1:
+        raise ValueError(f"--workers: {args.workers}, expected >= 1")
+    infos, values = inspect_directory(args.data_dir, not args.no_values, args.workers)
     info = summary(infos)
     if not args.no_values:
-        info["values_checked"] = check_values(infos)
+        info["values_checked"] = values
     if args.json:
         print(json.dumps(info))
     else:
@@ -153,8 +155,9 @@ def evaluate(args) -> int:
     names = read_split(data_dir, args.split)
     run, training_seed = "expert", None
     if args.model:
-        checkpoint = resolve_checkpoint(args.model)
-        run, training_seed = checkpoint.parent.name, load_checkpoint(checkpoint)["train_config"]["seed"]
+        checkpoint = resolve_checkpoint(args.model)  # a run's best.pt or last.pt is named by its run directory
+        run = checkpoint.parent.name if checkpoint.name in ("best.pt", "last.pt") else checkpoint.stem
+        training_seed = load_checkpoint(checkpoint)["train_config"]["seed"]
     replays = rollout.plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None
     recs = rollout.evaluate(
         args.model, clip_frames(data_dir, names), paths.clips, cfg, progress=not args.quiet, episodes=replays
@@ -262,6 +265,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="check the layout and shapes only, not that every observation and action the GPT reads is finite",
     )
+    p.add_argument("--workers", type=int, default=2, help="processes that read the values (default: 2)")
     p = verb(train, "train one run: pretrain, finetune or scratch (resumes a killed run)")
     p.add_argument(
         "regime",

@@ -28,7 +28,7 @@ from hmg.__main__ import main
 from hmg.bench.data import bench_reading
 from hmg.mocapact import h5 as h5layout
 from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats
-from hmg.mocapact.dataset import DataError, SnippetInfo, check_values, describe, read_episode, read_split
+from hmg.mocapact.dataset import DataError, SnippetInfo, describe, inspect_directory, read_episode, read_split
 from hmg.mocapact.h5 import write_dataset_metrics
 from hmg.mocapact.layout import CONTEXT
 
@@ -230,11 +230,12 @@ def _edit(path, edit):
 
 
 def _fails(directory, *parts, metadata=True):
-    """The cache build, `check_values` (what `hmg inspect` runs) and, where the metadata shows the fault,
-    `describe` stop with one message holding `parts`."""
+    """The cache build, `inspect_directory` (what `hmg inspect` runs, in one process and in two) and, where
+    the metadata shows the fault, `describe` stop with one message holding `parts`."""
     calls = [
         lambda: build_cache(directory, directory.parent / "cache", progress=False),
-        lambda: check_values(describe(directory, check_episodes=False)),
+        lambda: inspect_directory(directory),
+        lambda: inspect_directory(directory, workers=2),
     ]
     calls += [lambda: describe(directory)] if metadata else []
     for call in calls:

@@ -8,6 +8,7 @@ Torch-free on purpose.
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,18 +101,36 @@ def describe(data_dir: str | Path, clips: list[str] | None = None, check_episode
     return [describe_clip(p, check_episodes) for p in paths]
 
 
-def check_values(infos: list[ClipInfo]) -> int:
+def _check_clip_values(info: ClipInfo) -> int:
     """Read every episode's GPT columns and mean actions and stop at the first NaN/inf with its file,
     key, row and column (as the window cache would, before any training). Returns the values read."""
     checked = 0
-    for c in infos:
-        with h5.open_clip(c.path) as f:
-            columns = h5.read_gpt_columns(f, c.path)
-            for s in c.snippets:
-                for i, T in enumerate(s.lengths):
-                    obs, act = h5.read_episode_arrays(f, c.path, s.name, i, T, columns)
-                    checked += obs.size + act.size
+    with h5.open_clip(info.path) as f:
+        columns = h5.read_gpt_columns(f, info.path)
+        for s in info.snippets:
+            for i, T in enumerate(s.lengths):
+                obs, act = h5.read_episode_arrays(f, info.path, s.name, i, T, columns)
+                checked += obs.size + act.size
     return checked
+
+
+def _inspect_clip(job: tuple[Path, bool]) -> tuple[ClipInfo, int]:
+    path, values = job
+    info = describe_clip(path)
+    return info, _check_clip_values(info) if values else 0
+
+
+def inspect_directory(data_dir: str | Path, values: bool = True, workers: int = 1) -> tuple[list[ClipInfo], int]:
+    """`describe` every clip file of a directory and, with `values`, read every value the GPT reads, over `workers`
+    processes (in clip order, so the first bad file is the one reported). Returns the clips and the
+    number of values read."""
+    jobs = [(p, values) for p in clip_files(data_dir)]
+    if workers <= 1 or len(jobs) <= 1:
+        results = list(map(_inspect_clip, jobs))
+    else:
+        with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
+            results = list(pool.imap(_inspect_clip, jobs))
+    return [info for info, _ in results], sum(n for _, n in results)
 
 
 def clip_frames(data_dir: str | Path, clips: list[str] | None = None) -> dict[str, int]:
