@@ -25,3 +25,5 @@ def test_seeds_per_model():
     for bad in (3, [], [0, -1], ["0"], [True]):
         with pytest.raises(ValueError, match="expected a list of training seeds"):
             s.seeds_of("HMG", bad)
+    with pytest.raises(ValueError, match="model 'HMGG': expected one of HMG, MoCapAct-Large"):
+        s.seeds_of("HMGG")

@@ -76,6 +76,8 @@ class Study:
 
     def seeds_of(self, name: str, seeds=None) -> tuple[int, ...]:
         """The training seeds of a model: the main ones (or `seeds`), or the ablations'."""
+        if name not in MODELS:
+            raise ValueError(f"model {name!r}: expected one of {', '.join(MODELS)}")
         if seeds is not None and not (
             isinstance(seeds, (list, tuple))
             and seeds
