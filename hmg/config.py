@@ -57,6 +57,16 @@ def _distinct(values: tuple) -> bool:
     return len(set(values)) == len(values)
 
 
+def at_least(config, low: int, *names: str) -> list[tuple[bool, str]]:
+    """`require` checks that each named field of `config` is >= `low`."""
+    return [(getattr(config, n) >= low, f"{n}: {getattr(config, n)}, expected >= {low}") for n in names]
+
+
+def positive(config, *names: str) -> list[tuple[bool, str]]:
+    """`require` checks that each named field of `config` is > 0."""
+    return [(getattr(config, n) > 0, f"{n}: {getattr(config, n)}, expected > 0") for n in names]
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """How the embedded expert dataset is built (or where the real MoCapAct data lies)."""
@@ -94,22 +104,15 @@ class DataConfig:
                 len(self.families) > 0 and _distinct(self.families),
                 f"families: {self.families}, expected distinct names",
             ),
-            (self.train_per_family >= 1, f"train_per_family: {self.train_per_family}, expected >= 1"),
-            (self.val_per_family >= 1, f"val_per_family: {self.val_per_family}, expected >= 1"),
+            *at_least(self, 1, "train_per_family", "val_per_family"),
             (0 < self.duration[0] <= self.duration[1], f"duration: {self.duration}, expected 0 < min <= max seconds"),
             (
                 1 <= self.small_rollouts <= self.large_rollouts,
                 f"small_rollouts, large_rollouts: {self.small_rollouts}, {self.large_rollouts}, expected "
                 "1 <= small_rollouts <= large_rollouts",
             ),
-            (self.noise >= 0, f"noise: {self.noise}, expected >= 0"),
-            (self.quality_rollouts >= 1, f"quality_rollouts: {self.quality_rollouts}, expected >= 1"),
-            (
-                self.locomotion_quality_rollouts >= 1,
-                f"locomotion_quality_rollouts: {self.locomotion_quality_rollouts}, expected >= 1",
-            ),
-            (self.seed >= 0, f"seed: {self.seed}, expected >= 0"),
-            (self.workers >= 1, f"workers: {self.workers}, expected >= 1"),
+            *at_least(self, 0, "noise", "seed"),
+            *at_least(self, 1, "quality_rollouts", "locomotion_quality_rollouts", "workers"),
         )
 
 
@@ -193,21 +196,12 @@ class TrainConfig:
             ),
             (self.loss in ("mse", "gaussian_nll"), f"loss: {self.loss!r}, expected mse or gaussian_nll"),
             (self.schedule in ("cosine", "constant"), f"schedule: {self.schedule!r}, expected cosine or constant"),
-            (self.steps > 0, f"steps: {self.steps}, expected > 0"),
-            (self.batch_size > 0, f"batch_size: {self.batch_size}, expected > 0"),
-            (self.lr > 0, f"lr: {self.lr}, expected > 0"),
-            (self.warmup >= 0, f"warmup: {self.warmup}, expected >= 0"),
+            *positive(self, "steps", "batch_size", "lr", "grad_clip"),
+            *positive(self, "val_interval", "val_windows", "checkpoint_interval", "log_interval"),
+            *at_least(self, 0, "warmup", "weight_decay", "obs_var_floor", "seed"),
+            *at_least(self, 1, "threads"),
             (0 <= self.min_lr_ratio <= 1, f"min_lr_ratio: {self.min_lr_ratio}, expected 0 <= ratio <= 1"),
-            (self.weight_decay >= 0, f"weight_decay: {self.weight_decay}, expected >= 0"),
             (all(0 <= b < 1 for b in self.betas), f"betas: {self.betas}, expected two values in [0, 1)"),
-            (self.grad_clip > 0, f"grad_clip: {self.grad_clip}, expected > 0"),
-            (self.obs_var_floor >= 0, f"obs_var_floor: {self.obs_var_floor}, expected >= 0"),
-            *(
-                (getattr(self, k) > 0, f"{k}: {getattr(self, k)}, expected > 0")
-                for k in ("val_interval", "val_windows", "checkpoint_interval", "log_interval")
-            ),
-            (self.seed >= 0, f"seed: {self.seed}, expected >= 0"),
-            (self.threads >= 1, f"threads: {self.threads}, expected >= 1"),
             (self.regime != "finetune" or bool(self.init), "init: missing, finetune needs --init (a pretraining run)"),
             (self.regime == "finetune" or self.freeze == "none", f"freeze: {self.freeze!r} applies to finetune only"),
             (self.regime != "pretrain" or self.loss == "mse", f"loss: {self.loss!r}, pretraining uses mse"),
@@ -258,18 +252,14 @@ class RolloutConfig:
 
     def __post_init__(self):
         require(
-            (self.episodes_per_clip >= 1, f"episodes_per_clip: {self.episodes_per_clip}, expected >= 1"),
+            *at_least(self, 1, "episodes_per_clip", "batch_size", "workers"),
+            *at_least(self, 0, "noise", "push", "seed"),
             (
                 0 < self.prompt_steps < self.max_steps,
                 f"prompt_steps, max_steps: {self.prompt_steps}, {self.max_steps}, "
                 "expected 0 < prompt_steps < max_steps",
             ),
             (self.start in ("random", "clip_start"), f"start: {self.start!r}, expected random or clip_start"),
-            (self.batch_size >= 1, f"batch_size: {self.batch_size}, expected >= 1"),
-            (self.noise >= 0, f"noise: {self.noise}, expected >= 0"),
-            (self.push >= 0, f"push: {self.push}, expected >= 0"),
-            (self.seed >= 0, f"seed: {self.seed}, expected >= 0"),
-            (self.workers >= 1, f"workers: {self.workers}, expected >= 1"),
         )
 
 
@@ -308,20 +298,15 @@ class StudyConfig:
                 (len(v) > 0 and _distinct(v) and min(v) >= 0, f"{k}: {v}, expected distinct seeds >= 0")
                 for k, v in (("seeds", self.seeds), ("ablation_seeds", self.ablation_seeds))
             ),
-            (self.jobs >= 1, f"jobs: {self.jobs}, expected >= 1"),
-            *(
-                (getattr(self, k) >= 1, f"{k}: {getattr(self, k)}, expected >= 1")
-                for k in ("train_prompts", "val_prompts", "stress_prompts")
-            ),
+            *at_least(self, 1, "jobs", "train_prompts", "val_prompts", "stress_prompts"),
+            *positive(self, "push_seconds", "continuation_seconds"),
+            *at_least(self, 0, "long_noise"),
             (all(p > 0 for p in self.pushes), f"pushes: {self.pushes}, expected impulses > 0"),
-            (self.push_seconds > 0, f"push_seconds: {self.push_seconds}, expected > 0"),
             (self.long_seconds >= 0, f"long_seconds: {self.long_seconds}, expected >= 0 (0: no long condition)"),
-            (self.long_noise >= 0, f"long_noise: {self.long_noise}, expected >= 0"),
             (
                 len(self.long_splits) > 0 and set(self.long_splits) <= {"train", "val"},
                 f"long_splits: {self.long_splits}, expected some of train, val",
             ),
-            (self.continuation_seconds > 0, f"continuation_seconds: {self.continuation_seconds}, expected > 0"),
         )
 
 
@@ -340,9 +325,8 @@ class CalibrationConfig:
 
     def __post_init__(self):
         require(
-            (self.jobs >= 1, f"jobs: {self.jobs}, expected >= 1"),
-            (self.push >= 0, f"push: {self.push}, expected >= 0"),
-            (self.prompts >= 1, f"prompts: {self.prompts}, expected >= 1"),
+            *at_least(self, 1, "jobs", "prompts"),
+            *at_least(self, 0, "push"),
         )
         for i, point in enumerate(self.points):
             require(({"regime", "data"} <= set(point), f"points[{i}]: {point}, expected a regime and a data set"))
@@ -384,16 +368,25 @@ class Params:
         return self.rollout.max_steps * CONTROL_TIMESTEP
 
 
+# A type in words for error messages: (one, several).
+_WORDS = {
+    bool: ("true or false", "booleans"),
+    int: ("an integer", "integers"),
+    float: ("a number", "numbers"),
+    str: ("a string", "strings"),
+    dict: ("a mapping", "mappings"),
+}
+
+
 def _expected(hint) -> str:
     """A type hint in words, for error messages."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
         return " or ".join("null" if a is type(None) else _expected(a) for a in args)
     if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {_expected(args[0]).removeprefix('a ').removeprefix('an ')}s"
-        return f"a list of {len(args)} {_expected(args[0]).removeprefix('a ').removeprefix('an ')}s"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a mapping"}[hint]
+        several = _WORDS[args[0]][1]
+        return f"a list of {several}" if args[1:] == (Ellipsis,) else f"a list of {len(args)} {several}"
+    return _WORDS[hint][0]
 
 
 def _typed(value, hint):

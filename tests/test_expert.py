@@ -100,6 +100,12 @@ def test_foot_loads_carry_the_weight_and_their_jacobian_predicts_a_sinking_body(
     np.testing.assert_allclose(change, -1e-4 * F[:, 2], rtol=0.05, atol=0.05)
 
 
+def at_standing(rig):
+    """linearise's and lqr_gain's first arguments: the standing equilibrium, the default LQR."""
+    h, statics, standing = rig
+    return h, statics, standing.qpos, standing.ctrl, LQRConfig()
+
+
 def test_relative_swing_foot_cost_leaves_a_rigidly_displaced_body_alone(rig):
     h, statics, standing = rig
     shift = np.zeros(2 * h.model.nv + h.model.na)
@@ -107,16 +113,7 @@ def test_relative_swing_foot_cost_leaves_a_rigidly_displaced_body_alone(rig):
     cost = {}
     for relative in (False, True):
         stepping = SteppingConfig(swing_foot_relative=relative)
-        _, _, Q, _, _ = linearise(
-            h,
-            statics,
-            standing.qpos,
-            standing.ctrl,
-            LQRConfig(),
-            load={"l": 1.0, "r": 0.0},
-            floating="r",
-            stepping=stepping,
-        )
+        _, _, Q, _, _ = linearise(*at_standing(rig), load={"l": 1.0, "r": 0.0}, floating="r", stepping=stepping)
         cost[relative] = shift @ Q @ shift
     assert cost[False] == pytest.approx(SteppingConfig().swing_foot_weight * 1e-4, rel=1e-3)
     assert abs(cost[True]) < 1e-6 * cost[False]
@@ -126,30 +123,20 @@ def test_force_aware_gain_penalises_the_foot_loads_and_still_solves_its_riccati_
     h, statics, standing = rig
     load = {"l": 0.5, "r": 0.5}
     kwargs = dict(load=load, ctrl=standing.ctrl)
-    plain = lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), **kwargs)
+    plain = lqr_gain(*at_standing(rig), **kwargs)
     aware = STEPPING_EXPERTS["force_aware"]
-    _, _, _, R, N = linearise(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=aware, **kwargs)
+    _, _, _, R, N = linearise(*at_standing(rig), stepping=aware, **kwargs)
     assert np.abs(R - np.eye(h.model.nu)).max() > 1e-3 and np.abs(N).max() > 1e-3
-    gain = lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=aware, **kwargs)
+    gain = lqr_gain(*at_standing(rig), stepping=aware, **kwargs)
     assert np.linalg.norm(gain - plain) > 0.1 * np.linalg.norm(plain)
     unweighted = replace(aware, contact_force_weight=0.0, swing_foot_relative=False)
-    np.testing.assert_array_equal(
-        lqr_gain(h, statics, standing.qpos, standing.ctrl, LQRConfig(), stepping=unweighted, **kwargs), plain
-    )
+    np.testing.assert_array_equal(lqr_gain(*at_standing(rig), stepping=unweighted, **kwargs), plain)
 
 
 def test_riccati_by_doubling_matches_scipys_qz_and_refuses_an_unstabilisable_system(rig, monkeypatch):
     h, statics, standing = rig
-    A, B, Q, R, N = linearise(
-        h,
-        statics,
-        standing.qpos,
-        standing.ctrl,
-        LQRConfig(),
-        load={"l": 0.5, "r": 0.5},
-        ctrl=standing.ctrl,
-        stepping=STEPPING_EXPERTS["force_aware"],
-    )
+    load, aware = {"l": 0.5, "r": 0.5}, STEPPING_EXPERTS["force_aware"]
+    A, B, Q, R, N = linearise(*at_standing(rig), load=load, ctrl=standing.ctrl, stepping=aware)
     g = np.sqrt(LQRConfig().discount)
     P_qz = solve_discrete_are(g * A, g * B, Q, R, s=N)
     with monkeypatch.context() as m:  # doubling alone: the QZ fallback would fail loudly

@@ -128,6 +128,10 @@ def test_two_processes_match_one_with_the_same_global_batch(tiny_runs, tmp_path)
 
 def test_bad_input(tiny_runs, tmp_path, capsys):
     paths, _ = tiny_runs
+
+    def finetune(init, out):
+        return run(paths, "finetune", "--steps", "5", "--data", "small", "--init", init, "--out", out)
+
     assert run(paths, "finetune", "--steps", "5", "--data", "small", "--init", str(tmp_path / "none")) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     assert run(paths, "scratch", "--steps", "5", "--preset", "huge", "--out", str(tmp_path / "x")) == 2
@@ -136,41 +140,13 @@ def test_bad_input(tiny_runs, tmp_path, capsys):
     assert "loss" in capsys.readouterr().err
     # Fine-tuning needs a pretraining checkpoint whose normalisation fits the data.
     assert run(paths, "scratch", "--steps", "5", "--out", str(tmp_path / "act")) == 0
-    assert (
-        run(
-            paths,
-            "finetune",
-            "--steps",
-            "5",
-            "--data",
-            "small",
-            "--init",
-            str(tmp_path / "act"),
-            "--out",
-            str(tmp_path / "y"),
-        )
-        == 2
-    )
+    assert finetune(str(tmp_path / "act"), str(tmp_path / "y")) == 2
     assert "observation head" in capsys.readouterr().err
     assert run(paths, "pretrain", "--steps", "5", "--out", str(tmp_path / "pre")) == 0
     ckpt = torch.load(tmp_path / "pre" / "best.pt", weights_only=False)
     ckpt["model"]["obs_mean"] += 100.0
     torch.save(ckpt, tmp_path / "shifted.pt")
-    assert (
-        run(
-            paths,
-            "finetune",
-            "--steps",
-            "5",
-            "--data",
-            "small",
-            "--init",
-            str(tmp_path / "shifted.pt"),
-            "--out",
-            str(tmp_path / "z"),
-        )
-        == 2
-    )
+    assert finetune(str(tmp_path / "shifted.pt"), str(tmp_path / "z")) == 2
     assert "normalisation does not match" in capsys.readouterr().err
     # A diverging run stops on the non-finite loss and names the last good checkpoint.
     assert (

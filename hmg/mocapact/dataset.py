@@ -7,6 +7,7 @@ Torch-free on purpose.
 
 from __future__ import annotations
 
+import functools
 import math
 import multiprocessing as mp
 from dataclasses import dataclass
@@ -76,9 +77,11 @@ def clip_files(data_dir: str | Path) -> list[Path]:
     return files
 
 
-def describe_clip(path: str | Path, check_episodes: bool = True) -> ClipInfo:
+def describe_clip(path: str | Path, check_episodes: bool = True, values: bool = False) -> ClipInfo:
     """Snippets and episode lengths of one clip file; with `check_episodes`, also every episode's
-    dataset shapes (metadata only, no array data read)."""
+    dataset shapes (metadata only); with `values`, also every episode's GPT columns and mean actions
+    read, stopping at the first NaN/inf with its file, key, row and column (as the window cache would,
+    before any training)."""
     path = Path(path)
     with h5.open_clip(path) as f:
         n_start, n_rsi = h5.rollout_counts(f, path)
@@ -86,8 +89,10 @@ def describe_clip(path: str | Path, check_episodes: bool = True) -> ClipInfo:
         snippets, widths = [], set()
         for name in h5.snippet_names(f, path):
             lengths = h5.episode_lengths(f, path, name, n_start, n_rsi)
-            if check_episodes:
-                widths |= {h5.check_episode(f, path, name, i, T, columns) for i, T in enumerate(lengths)}
+            for i, T in enumerate(lengths) if check_episodes or values else ():
+                widths.add(h5.check_episode(f, path, name, i, int(T), columns))
+                if values:
+                    h5.read_checked_episode(f, path, name, i, int(T), columns)
             start, end = h5.parse_snippet(name, path.stem)
             snippets.append(SnippetInfo(name, start, end, n_start, tuple(int(T) for T in lengths)))
     if len(widths) > 1:
@@ -101,36 +106,18 @@ def describe(data_dir: str | Path, clips: list[str] | None = None, check_episode
     return [describe_clip(p, check_episodes) for p in paths]
 
 
-def _check_clip_values(info: ClipInfo) -> int:
-    """Read every episode's GPT columns and mean actions and stop at the first NaN/inf with its file,
-    key, row and column (as the window cache would, before any training). Returns the values read."""
-    checked = 0
-    with h5.open_clip(info.path) as f:
-        columns = h5.read_gpt_columns(f, info.path)
-        for s in info.snippets:
-            for i, T in enumerate(s.lengths):
-                obs, act = h5.read_episode_arrays(f, info.path, s.name, i, T, columns)
-                checked += obs.size + act.size
-    return checked
-
-
-def _inspect_clip(job: tuple[Path, bool]) -> tuple[ClipInfo, int]:
-    path, values = job
-    info = describe_clip(path)
-    return info, _check_clip_values(info) if values else 0
-
-
 def inspect_directory(data_dir: str | Path, values: bool = True, workers: int = 1) -> tuple[list[ClipInfo], int]:
-    """`describe` every clip file of a directory and, with `values`, read every value the GPT reads, over `workers`
-    processes (in clip order, so the first bad file is the one reported). Returns the clips and the
-    number of values read."""
-    jobs = [(p, values) for p in clip_files(data_dir)]
-    if workers <= 1 or len(jobs) <= 1:
-        results = list(map(_inspect_clip, jobs))
+    """`describe` every clip file of a directory and, with `values`, read every value the GPT reads, over
+    `workers` processes (in clip order, so the first bad file is the one reported). Returns the clips and
+    the number of values read."""
+    paths, describe_one = clip_files(data_dir), functools.partial(describe_clip, values=values)
+    if workers <= 1 or len(paths) <= 1:
+        infos = list(map(describe_one, paths))
     else:
-        with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
-            results = list(pool.imap(_inspect_clip, jobs))
-    return [info for info, _ in results], sum(n for _, n in results)
+        with mp.get_context("fork").Pool(min(workers, len(paths))) as pool:
+            infos = list(pool.imap(describe_one, paths))
+    lengths = [T for c in infos for s in c.snippets for T in s.lengths]
+    return infos, (sum(lengths) * (OBS_DIM + ACT_DIM) + len(lengths) * OBS_DIM) if values else 0
 
 
 def clip_frames(data_dir: str | Path, clips: list[str] | None = None) -> dict[str, int]:

@@ -328,6 +328,13 @@ def read_episode_arrays(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Selected proprio columns (T+1, len(columns)) and mean actions (T, 56), float32, checked finite."""
     check_episode(f, path, snippet, episode, T, columns)
+    return read_checked_episode(f, path, snippet, episode, T, columns)
+
+
+def read_checked_episode(
+    f: h5py.File, path: str | Path, snippet: str, episode: int, T: int, columns: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`read_episode_arrays` of an episode whose shapes `check_episode` has passed."""
     okey, akey = proprio_key(snippet, episode), f"{snippet}/{episode}/mean_actions"
     obs = read(f, path, okey, (T + 1, None), "f", f"(T+1, D) with T = {T}")[:, columns].astype(np.float32)
     act = read(f, path, akey, (T, ACT_DIM), "f", f"(T, {ACT_DIM}) with T = {T}").astype(np.float32)
