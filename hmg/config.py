@@ -77,6 +77,9 @@ class DataConfig:
     """Training behaviours drawn per family."""
     val_per_family: int = 1
     """Held-out validation behaviours per family (split by behaviour, like MoCapAct's val clips)."""
+    in_place_per_family: tuple[int, int] | None = None
+    """Training and validation behaviours per in-place family (null: as every family), so that most
+    behaviours step, as most of MoCapAct's clips locomote."""
     duration: tuple[float, float] = (6.0, 10.0)
     """Clip length range in seconds; each behaviour draws its own."""
     small_rollouts: int = 2
@@ -96,6 +99,12 @@ class DataConfig:
     mocapact_dir: str | None = None
     """Paper scale: a directory with the real MoCapAct `small/` and `large/` rollout files."""
 
+    def per_family(self, family: str) -> tuple[int, int]:
+        """(training, validation) behaviours of `family`."""
+        if family in IN_PLACE_FAMILIES and self.in_place_per_family is not None:
+            return self.in_place_per_family
+        return self.train_per_family, self.val_per_family
+
     def __post_init__(self):
         unknown = [f for f in self.families if f not in FAMILIES]
         require(
@@ -105,6 +114,10 @@ class DataConfig:
                 f"families: {self.families}, expected distinct names",
             ),
             *at_least(self, 1, "train_per_family", "val_per_family"),
+            (
+                self.in_place_per_family is None or min(self.in_place_per_family) >= 1,
+                f"in_place_per_family: {self.in_place_per_family}, expected [train, val], each >= 1, or null",
+            ),
             (0 < self.duration[0] <= self.duration[1], f"duration: {self.duration}, expected 0 < min <= max seconds"),
             (
                 1 <= self.small_rollouts <= self.large_rollouts,

@@ -1,18 +1,21 @@
 # Default scale: the embedded study on a laptop CPU, with a dataset the project simulates itself.
 scale: default
 data:
-  # The in-place families and, of the stepping ones, march, turn and side step: those whose expert keeps
-  # >= 80 % of noisy rollouts up (figures/locomotion_quality.md; walk and march with a gesture do not).
-  families: [stand, wave, arm_swing, arms_raise, reach, head, twist, side_bend, fwd_bend, squat,
-             weight_shift, sway, combo, turn, march, side_step]
-  train_per_family: 4     # 64 training behaviours
-  val_per_family: 1       # 16 held-out validation behaviours
+  # Mostly stepping, as MoCapAct's clips mostly locomote: the stepping families whose expert keeps >= 80 %
+  # of noisy rollouts up on every behaviour the dataset draws (figures/locomotion_quality.md and, as
+  # collection resamples them, figures/expert_quality.md), 8 + 3 behaviours each, and three whole-body
+  # in-place families, 2 + 1 each (the arm, head and trunk ones end at the cap for every model). Side step
+  # and march with a gesture pass make locomotion (72/88, 77/88) but not once resampled (43/64, 48/64).
+  families: [march, turn, walk, squat, weight_shift, combo]
+  train_per_family: 8     # 24 training stepping behaviours (+ 6 in-place)
+  val_per_family: 3       # 9 held-out stepping behaviours (+ 3 in-place)
+  in_place_per_family: [2, 1]
   duration: [6.0, 10.0]
-  small_rollouts: 2       # Small: S = R = 2 per snippet
+  small_rollouts: 2       # Small: S = R = 2 per snippet, the first of Large's
   large_rollouts: 20      # Large: S = R = 20 (10 x Small, as MoCapAct's 10/10 vs 100/100)
   noise: 0.1
   quality_rollouts: 3     # noisy 10-s rollouts per in-place behaviour in the expert-quality table;
-  locomotion_quality_rollouts: 8  # per stepping one 8: a family's 5 x 8 = 40 decide whether it ships
+  locomotion_quality_rollouts: 8  # per stepping one 8: a family's 11 x 8 = 88 decide whether it ships
   seed: 0
   workers: 2
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).

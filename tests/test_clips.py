@@ -10,6 +10,7 @@ from dm_control.locomotion.mocap import loader
 from dm_control.locomotion.tasks.reference_pose import tracking, types
 from dm_control.locomotion.walkers import cmu_humanoid
 
+from hmg.config import DataConfig
 from hmg.mocapact.layout import MOCAPACT_OBSERVABLES, MOCAPACT_PROPRIO_DIM, SNIPPET_MAX
 from hmg.sim import clips as C
 from hmg.sim.balance import Statics
@@ -153,6 +154,12 @@ def test_split_files(tmp_path):
     C.write_splits(tmp_path, ["SYN_a_000", "SYN_b_000"], ["SYN_c_000"])
     assert (tmp_path / "train_clips.txt").read_text().split() == ["SYN_a_000", "SYN_b_000"]
     assert (tmp_path / "val_clips.txt").read_text().split() == ["SYN_c_000"]
-    train, val = C.Catalogue(("stand", "wave"), 2, 1, (6.0, 10.0), seed=0).draw()
+    train, val = C.draw_catalogue(DataConfig(("stand", "wave"), 2, 1, duration=(6.0, 10.0)))
     assert [b.name for b in val] == ["SYN_stand_002", "SYN_wave_002"]
     assert len(train) == 4 and all(6.0 <= b.duration <= 10.0 for b in train + val)
+    # Fewer in-place behaviours than stepping ones, as most of MoCapAct's clips locomote.
+    train, val = C.draw_catalogue(DataConfig(("march", "squat"), 3, 2, in_place_per_family=(1, 1)))
+    assert [b.name for b in train] == ["SYN_march_000", "SYN_march_001", "SYN_march_002", "SYN_squat_000"]
+    assert [b.name for b in val] == ["SYN_march_003", "SYN_march_004", "SYN_squat_001"]
+    assert [C.family_of(b.name) for b in val] == ["march", "march", "squat"]
+    assert C.family_of("CMU_016_22") is None and C.family_of("SYN_nothing_000") is None

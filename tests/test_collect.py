@@ -58,6 +58,14 @@ def test_layout_counts_and_labels(collected):
     assert snippet.lengths[2] < T or not np.allclose(rsi_obs[0], obs[0])
     assert (paths.dataset("large") / "dataset_metrics.npz").exists()
     assert (paths.clips / "mocap.h5").exists()
+    # Small is nested in Large: its start- and RSI-rollouts are Large's first ones of each kind.
+    for c_small, c_large in zip(small, large):
+        for s_small, s_large in zip(c_small.snippets, c_large.snippets):
+            assert (s_small.n_start, s_small.n_rsi) == (1, 1)
+            for i, j in ((0, 0), (1, s_large.n_start)):
+                ours, theirs = read_episode(c_small.path, s_small.name, i), read_episode(c_large.path, s_large.name, j)
+                for a, b in zip(ours, theirs):
+                    np.testing.assert_array_equal(a, b)
 
 
 def test_inspect_agrees_with_what_was_written(collected):

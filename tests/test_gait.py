@@ -67,22 +67,39 @@ def test_plan_refuses_bad_input():
 
 def test_locomotion_behaviours_are_deterministic_and_last_their_plan():
     for family in LOCOMOTION_FAMILIES:
-        b = C.sample_behaviour(family, 2, seed=3, duration=7.0)
-        assert b == C.sample_behaviour(family, 2, seed=3, duration=7.0)
-        assert C.Behaviour.from_json(b.to_json()) == b
-        assert len(b.steps) == 2 and bool(b.channels) == (family == "march_gesture")
-        assert b.duration == pytest.approx(TIMING.seconds(b.steps), abs=CONTROL_TIMESTEP)
+        for i in range(6):
+            b = C.sample_behaviour(family, i, seed=3, duration=7.0)
+            assert b == C.sample_behaviour(family, i, seed=3, duration=7.0)
+            assert C.Behaviour.from_json(b.to_json()) == b
+            assert bool(b.channels) == (family == "march_gesture")
+            assert b.duration == pytest.approx(C.timing(family).seconds(b.steps), abs=CONTROL_TIMESTEP)
+            if family == "side_step":  # out and back with one foot, then with the other
+                assert [s[0] for s in b.steps][::2] == [s[0] for s in b.steps][1::2] and len(b.steps) == 4
+                assert b.steps[1][1:] == b.steps[3][1:] == (0.0, 0.0, 0.0)
+            else:  # the feet alternate, 3-5 steps
+                assert C.STEPS[0] <= len(b.steps) <= C.STEPS[1]
+                assert all(a[0] != c[0] for a, c in zip(b.steps, b.steps[1:]))
     # A march with a gesture: the march's footholds, and channels on arms or head, never on the legs or spine.
     for i in range(10):
         b = C.sample_behaviour("march_gesture", i, seed=0, duration=7.0)
-        assert [s[1:] for s in b.steps] == [(0.0, 0.0, 0.0)] * 2 and {s[0] for s in b.steps} == {"l", "r"}
+        assert [s[1:] for s in b.steps] == [(0.0, 0.0, 0.0)] * len(b.steps)
         assert b.channels and not any(is_leg_or_spine(c.joint) for c in b.channels)
         assert all(0.0 < abs(c.amp) + abs(c.bias) for c in b.channels)
-    walk = C.sample_behaviour("walk", 0, 0, 8.0)
-    assert 0.10 <= walk.steps[0][1] <= 0.15 and walk.steps[1][1] == walk.steps[0][1]
+    # Walks go forward or backward by 10-15 cm a step, the other foot closing up each time.
+    directions = set()
+    for i in range(8):
+        walk = C.sample_behaviour("walk", i, 0, 8.0)
+        length = walk.steps[0][1]
+        assert 0.10 <= abs(length) <= 0.15 and walk.steps[1][1] == length
+        assert walk.steps[2][1] == pytest.approx(2 * length)
+        directions.add(np.sign(length))
+    assert directions == {-1.0, 1.0}
     assert C.shrink(walk).steps[0][1] == pytest.approx(0.7 * walk.steps[0][1])
+    assert C.timing("walk").swing < C.timing("march").swing
+    # A turn rotates both feet a pair at a time, further with each pair.
     turn = C.sample_behaviour("turn", 0, 0, 8.0)
     assert turn.steps[0][3] == turn.steps[1][3] and 0.075 <= abs(turn.steps[0][3]) <= 0.15
+    assert turn.steps[2][3] == pytest.approx(2 * turn.steps[0][3])
 
 
 @pytest.fixture(scope="module")
@@ -170,21 +187,22 @@ def stepped(march, family):
 
 def test_turn_changes_the_heading_by_the_planned_angle(march):
     behaviour, heading, _ = stepped(march, "turn")
-    planned = behaviour.steps[0][3]
+    planned = behaviour.steps[-1][3]  # the last pair's
     assert abs(heading[-1] - heading[0] - planned) < 0.25 * abs(planned)
 
 
-def test_walk_moves_the_pelvis_forward_by_the_planned_distance(march):
+def test_walk_moves_the_pelvis_by_the_planned_distance(march):
     behaviour, _, pelvis = stepped(march, "walk")
-    planned = behaviour.steps[0][1]
-    assert abs(pelvis[-1, 0] - pelvis[0, 0] - planned) < 0.25 * planned
-    assert abs(pelvis[-1, 1] - pelvis[0, 1]) < 0.25 * planned  # forward, not sideways
+    planned = 0.5 * (behaviour.steps[-1][1] + behaviour.steps[-2][1])  # between the last two footholds
+    assert abs(pelvis[-1, 0] - pelvis[0, 0] - planned) < 0.25 * abs(planned)
+    assert abs(pelvis[-1, 1] - pelvis[0, 1]) < 0.25 * abs(planned)  # along the heading, not sideways
 
 
 def test_side_step_sets_the_foot_out_by_the_planned_width_and_back_on_a_held_pelvis(march):
     """The side step ships with the force-aware expert, whose reference keeps the pelvis at one height."""
     h, statics, standing, _, _ = march
-    behaviour = C.sample_behaviour("side_step", 0, seed=0, duration=8.0)
+    # At 0.7 of its width, as collection resamples it: at full width its clean rollout falls at 17 s.
+    behaviour = C.shrink(C.sample_behaviour("side_step", 0, seed=0, duration=8.0))
     tracked = track(h, statics, standing, behaviour)
     assert STEPPING_EXPERTS[SHIPPED_STEPPING_EXPERT["side_step"]].hold_pelvis_height
     # Within 1 cm after the inverse-dynamics re-balance (free, a side step's pelvis height varies by 6 cm).
@@ -268,11 +286,22 @@ def test_make_locomotion_measures_candidates_without_writing_a_dataset(tmp_path,
     assert not (tmp_path / "smoke" / "data").exists()
 
 
-def test_default_dataset_ships_exactly_the_stepping_families_that_pass():
+# Pass `make locomotion` (experts built without resampling) but not the dataset's own expert-quality
+# table: collection shrinks a behaviour whose clean rollout falls over its whole plan, and the shrunk
+# side steps and gesture marches fall more often (side step 43/64, march with a gesture 48/64, in the
+# 52-behaviour build of docs/decision-log.md, 2026-12-18).
+FAIL_ONCE_RESAMPLED = {"side_step", "march_gesture"}
+
+
+def test_default_dataset_ships_only_the_stepping_families_that_pass():
     """A stepping family belongs in the default dataset when its expert keeps >= 80 % of the noisy
-    rollouts up in the committed `make locomotion` table, and not otherwise."""
+    rollouts up in the committed `make locomotion` table (and in the dataset's expert-quality table,
+    where it is resampled as collection does), and not otherwise."""
     table = pd.read_csv(FIGURES / "locomotion_quality.csv").set_index("family").drop("all")
     assert set(table.index) == set(LOCOMOTION_FAMILIES)
     passing = set(table.index[table["noisy survival"] >= 0.8])
     shipped = set(load_params("default").data.families) & set(LOCOMOTION_FAMILIES)
-    assert shipped == passing
+    assert shipped == passing - FAIL_ONCE_RESAMPLED
+    quality = pd.read_csv(FIGURES / "expert_quality.csv").set_index("family")
+    assert (quality.loc[sorted(shipped), "noisy survival"] >= 0.8).all()
+    assert "walk" in shipped

@@ -84,6 +84,10 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     report = (figures / "REPORT.md").read_text()
     for section in ("## The paper's protocol", "## The stress protocol", "## Continuation", "## The paper's claims"):
         assert section in report, section
+    # Episode lengths per family, and the mix of the data (smoke: in-place families only).
+    assert "**Per family (validation)**" in report and "| squat " in report and "| all " in report
+    assert "The mix: stepping families none; in-place families stand 1 + 1, wave 1 + 1, squat 1 + 1" in report
+    assert "stepping share of transitions" in (figures / "datasets.md").read_text()
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(
             str(NOTEBOOKS[0]),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -48,6 +49,11 @@ STEPPING_BOUNDS = {
 }
 STEPPING_PREFERENCES = {"ltibiarx": (0.3, 0.03), "rtibiarx": (0.3, 0.03)}  # knees a little bent
 TIMING = gait.Timing()
+# Walking's weak phase is single support on the front foot (docs/decision-log.md, "Walking: where the
+# step-to falls"): a shorter swing and slower shifts keep 32/40 noisy two-step walks up over the whole
+# plan, the shipped timing 20/40.
+FAMILY_TIMING = {"walk": gait.Timing(shift=3.0, swing=0.5)}
+STEPS = (3, 5)  # steps per march, turn, walk: enough to fill most of a 15-s episode with stepping
 NECK = ("lowerneck", "upperneck", "head")
 GESTURES = ("wave", "arm_swing", "arms_raise", "reach", "head")  # arms and head only: the legs step
 
@@ -78,7 +84,7 @@ class Behaviour:
     com: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # x amp, y amp (m), freq, phase
     scale: float = 1.0  # shrunk by resampling when the clean rollout falls
     # Locomotion: footsteps (swing side, dx, dy, dyaw) from that foot's standing footprint, taken
-    # in order with `gait.TIMING`; empty for in-place behaviours (both feet planted throughout).
+    # in order with `timing(family)`; empty for in-place behaviours (both feet planted throughout).
     steps: tuple[tuple[str, float, float, float], ...] = ()
 
     @property
@@ -95,6 +101,12 @@ class Behaviour:
         d["squat"], d["com"] = tuple(d["squat"]), tuple(d["com"])
         d["steps"] = tuple((str(side), *map(float, rest)) for side, *rest in d.get("steps", ()))
         return Behaviour(**d)
+
+
+def family_of(clip: str) -> str | None:
+    """The family of an embedded clip id (`SYN_walk_003` -> walk); None for any other id."""
+    match = re.fullmatch(r"SYN_(.+)_\d{3}", clip)
+    return match.group(1) if match and match.group(1) in FAMILIES else None
 
 
 def _mirror(joint: str) -> float:
@@ -161,35 +173,46 @@ def _family_channels(family: str, rng: np.random.Generator, amp: float = 1.0) ->
     return out
 
 
+def timing(family: str) -> gait.Timing:
+    """The gait timing of a locomotion family."""
+    return FAMILY_TIMING.get(family, TIMING)
+
+
 def _footsteps(family: str, rng: np.random.Generator, amp: float) -> tuple:
-    """Two quasi-static steps (see `gait`): offsets of the swing foot from its standing footprint."""
+    """Quasi-static steps (see `gait`), feet alternating: offsets of the swing foot from its standing
+    footprint. March, turn and walk take 3-5 steps (`STEPS`), a side step two out-and-backs."""
     U, first = rng.uniform, str(rng.choice(["l", "r"]))
-    other = other_foot(first)
+    sides = [first, other_foot(first)]
+    n = int(rng.integers(STEPS[0], STEPS[1] + 1))
     if family in ("march", "march_gesture"):  # each foot lifts and lands where it stood
-        return ((first, 0.0, 0.0, 0.0), (other, 0.0, 0.0, 0.0))
-    if family == "side_step":  # one foot steps out and back
-        dy = amp * U(0.05, 0.10) * (1.0 if first == "l" else -1.0)
-        return ((first, 0.0, dy, 0.0), (first, 0.0, 0.0, 0.0))
-    if family == "turn":  # both feet rotate about the stance centre; the turn side opens first
+        return tuple((sides[i % 2], 0.0, 0.0, 0.0) for i in range(n))
+    if family == "side_step":  # one foot steps out and back, then the other
+        out = []
+        for side in sides:
+            dy = amp * U(0.05, 0.10) * (1.0 if side == "l" else -1.0)
+            out += [(side, 0.0, dy, 0.0), (side, 0.0, 0.0, 0.0)]
+        return tuple(out)
+    if family == "turn":  # both feet rotate about the stance centre, the turn side first, a pair at a time
         angle = amp * U(0.075, 0.15) * (1.0 if first == "l" else -1.0)  # 0.15-0.3 rad fell half as often
         steps = []
-        for side in (first, other):
+        for i in range(n):
+            side, yaw = sides[i % 2], angle * (i // 2 + 1)
             y = STANCE_HALF_WIDTH * (1.0 if side == "l" else -1.0)
-            steps.append((side, -y * np.sin(angle), y * (np.cos(angle) - 1.0), angle))
+            steps.append((side, -y * np.sin(yaw), y * (np.cos(yaw) - 1.0), yaw))
         return tuple(steps)
-    # walk: one foot forward, the other closes up to it (a step-to gait), then stop
-    length = amp * U(0.10, 0.15)
-    return ((first, length, 0.0, 0.0), (other, length, 0.0, 0.0))
+    # walk, forward or backward: one foot steps, the other closes up to it (a step-to gait), and so on
+    length = amp * U(0.10, 0.15) * (1.0 if rng.random() < 0.5 else -1.0)
+    return tuple((sides[i % 2], length * (i // 2 + 1), 0.0, 0.0) for i in range(n))
 
 
 def sample_behaviour(family: str, index: int, seed: int, duration: float, scale: float = 1.0) -> Behaviour:
     """Behaviour number `index` of `family`, drawn from `seed` (same arguments, same behaviour).
-    A locomotion behaviour lasts as long as its footsteps take (`gait.TIMING`), not `duration`."""
+    A locomotion behaviour lasts as long as its footsteps take (`timing(family)`), not `duration`."""
     rng = np.random.default_rng([seed, FAMILIES.index(family) if family in FAMILIES else 99, index])
     name = f"SYN_{family}_{index:03d}"
     if family in LOCOMOTION_FAMILIES:
         steps = _footsteps(family, rng, scale)
-        seconds = np.ceil(TIMING.seconds(steps) / CONTROL_TIMESTEP) * CONTROL_TIMESTEP
+        seconds = np.ceil(timing(family).seconds(steps) / CONTROL_TIMESTEP) * CONTROL_TIMESTEP
         # A march with an upper-body gesture at the amplitude a combo's parts have.
         gesture = _family_channels(str(rng.choice(GESTURES)), rng, 0.6 * scale) if family == "march_gesture" else {}
         return Behaviour(name, family, seed, float(np.round(seconds, 2)), scale=scale, steps=steps, **gesture)
@@ -252,8 +275,8 @@ def step_plan(standing, behaviour: Behaviour) -> gait.Plan | None:
         (side, feet[side].x + dx, feet[side].y + dy, feet[side].yaw + dyaw) for side, dx, dy, dyaw in behaviour.steps
     )
     # A resampled (shrunk) behaviour also lifts its feet less.
-    timing = replace(TIMING, lift=TIMING.lift * min(1.0, behaviour.scale))
-    return gait.plan(feet, footholds, timing, behaviour.n_frames)
+    base = timing(behaviour.family)
+    return gait.plan(feet, footholds, replace(base, lift=base.lift * min(1.0, behaviour.scale)), behaviour.n_frames)
 
 
 def _facing(heading: float) -> np.ndarray:
@@ -389,22 +412,14 @@ def write_splits(directory: str | os.PathLike, train: list[str], val: list[str])
         write_text(Path(directory) / name, "\n".join(clips) + "\n")
 
 
-@dataclass
-class Catalogue:
-    """Which behaviours make a dataset: families × count, split by behaviour."""
-
-    families: tuple[str, ...] = IN_PLACE_FAMILIES
-    train_per_family: int = 4
-    val_per_family: int = 1
-    duration: tuple[float, float] = (6.0, 10.0)
-    seed: int = 0
-
-    def draw(self) -> tuple[list[Behaviour], list[Behaviour]]:
-        rng = np.random.default_rng(self.seed)
-        train, val = [], []
-        for fam in self.families:
-            for i in range(self.train_per_family + self.val_per_family):
-                dur = float(np.round(rng.uniform(*self.duration), 2))
-                b = sample_behaviour(fam, i, self.seed, dur)
-                (train if i < self.train_per_family else val).append(b)
-        return train, val
+def draw_catalogue(cfg) -> tuple[list[Behaviour], list[Behaviour]]:
+    """The training and validation behaviours of a `DataConfig`: per family its `per_family` counts,
+    each with its own duration drawn from `duration`."""
+    rng = np.random.default_rng(cfg.seed)
+    train, val = [], []
+    for family in cfg.families:
+        n_train, n_val = cfg.per_family(family)
+        for i in range(n_train + n_val):
+            duration = float(np.round(rng.uniform(*cfg.duration), 2))
+            (train if i < n_train else val).append(sample_behaviour(family, i, cfg.seed, duration))
+    return train, val

@@ -3,7 +3,8 @@
 For each behaviour (one clip): build the expert's reference (IK, inverse dynamics) and the dm_control
 mocap clip; resample it smaller if its clean rollout falls; then roll the expert out with executed
 action clip(label + N(0, σ²)) and the clean label stored as `mean_actions`, S start-rollouts then R
-random-start (RSI) rollouts per snippet, as MoCapAct did with its clip experts. Episodes end at the
+random-start (RSI) rollouts per snippet, as MoCapAct did with its clip experts; Small takes the first
+S of each kind from Large's (the same experts and noise, a tenth of the rollouts). Episodes end at the
 snippet end or when dm_control's tracking error exceeds 0.3 (`early_termination`).
 
 Work is spread over processes by clip; every random draw is seeded by (seed, clip, set, snippet,
@@ -131,11 +132,14 @@ def _clip_job(job: tuple[clips.Behaviour, DataConfig, RunPaths]) -> dict:
     h, statics, standing = _worker["h"], _worker["statics"], _worker["standing"]
     tracked = prepare(h, statics, standing, behaviour, paths.clips)
     name = tracked.behaviour.name
-    for set_id, (set_name, n) in enumerate(zip(SETS, (cfg.small_rollouts, cfg.large_rollouts))):
-        out = paths.dataset(set_name) / f"{name}.hdf5"
-        if not out.exists():
-            snippets = collect_set(h, tracked, n, cfg.noise, cfg.seed, set_id)
-            write_clip_file(out, snippets, EMBEDDED_OBSERVABLES, n, n)
+    small, large = (paths.dataset(s) / f"{name}.hdf5" for s in SETS)
+    if not (small.exists() and large.exists()):
+        # Small is a nested subset of Large: the first S start- and S RSI-rollouts of each snippet.
+        snippets = collect_set(h, tracked, cfg.large_rollouts, cfg.noise, cfg.seed, SETS.index("large"))
+        n = cfg.small_rollouts
+        nested = {k: eps[:n] + eps[cfg.large_rollouts : cfg.large_rollouts + n] for k, eps in snippets.items()}
+        write_clip_file(small, nested, EMBEDDED_OBSERVABLES, n, n)
+        write_clip_file(large, snippets, EMBEDDED_OBSERVABLES, cfg.large_rollouts, cfg.large_rollouts)
     row_file = paths.clips / f"{name}.quality.json"
     if row_file.exists():
         return json.loads(row_file.read_text())
@@ -166,12 +170,11 @@ def measure_candidates(
     as collection would (without resampling; stepping with the family's shipped expert, or with
     `STEPPING_EXPERTS[expert]` for every family) and measured as in the expert-quality table, with its
     CPU cost. Nothing is written to the datasets."""
-    per_family = cfg.train_per_family + cfg.val_per_family
     stepping = None if expert == "shipped" else STEPPING_EXPERTS[expert]
     jobs = [
         (clips.sample_behaviour(f, i, cfg.seed, cfg.duration[1]), cfg, stepping)
         for f in families
-        for i in range(per_family)
+        for i in range(sum(cfg.per_family(f)))
     ]
     with _pool(cfg.workers, paths.clips) as pool:
         return list(tqdm(pool.imap(_candidate_job, jobs), total=len(jobs), desc="candidates", disable=not progress))
@@ -229,7 +232,7 @@ def _write_if_changed(path: Path, text: str) -> None:
 
 def collect(cfg: DataConfig, paths: RunPaths, progress: bool = True) -> list[dict]:
     """Build the embedded Small and Large sets; returns one expert-quality row per clip."""
-    train, val = clips.Catalogue(cfg.families, cfg.train_per_family, cfg.val_per_family, cfg.duration, cfg.seed).draw()
+    train, val = clips.draw_catalogue(cfg)
     _start_or_resume(cfg, paths)
     behaviours = train + val
     # Stepping clips first (their experts take longest): no process is left with one at the end.

@@ -9,6 +9,7 @@ from functools import cached_property
 import numpy as np
 import pandas as pd
 
+from hmg.config import LOCOMOTION_FAMILIES
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
@@ -202,6 +203,7 @@ def _paper_protocol(x: _Inputs) -> list[str]:
             _markdown(pd.DataFrame(rows)),
             "",
         ]
+    lines += _per_family(x, cap)
     if {"HMG", "MoCapAct-Large"} <= set(present):
         d = metrics.durability(pooled(x.records, "HMG", "val"), pooled(x.records, "MoCapAct-Large", "val"))
         ours = {"HMG": (d["a_longer"], d["a_longer_mean_s"]), "MoCapAct-Large": (d["b_longer"], d["b_longer_mean_s"])}
@@ -217,6 +219,29 @@ def _paper_protocol(x: _Inputs) -> list[str]:
             lines.append(f"| {n} | {count} | {diff:.3f} | {ours[n][0]} of {d['behaviours']} | {gap} |")
         lines.append("")
     return lines
+
+
+def _per_family(x: _Inputs, cap: float) -> list[str]:
+    """Mean validation episode per family and model (all seeds), stepping families marked."""
+    columns = {n: pooled(x.records, n, "val") for n in ["expert", *x.present]}
+    families = sorted({r["family"] for recs in columns.values() for r in recs if r.get("family")})
+    if not families:
+        return []
+    rows = []
+    for family in [*families, "all"]:
+        chosen = {n: [r for r in recs if family in ("all", r["family"])] for n, recs in columns.items()}
+        stepping = "yes" if family in LOCOMOTION_FAMILIES else ""
+        row = {"family": family, "stepping": stepping, "expert episodes": len(chosen["expert"])}
+        for n, recs in chosen.items():
+            row[n] = float(metrics.seconds(recs).mean()) if recs else np.nan
+        rows.append(row)
+    return [
+        f"**Per family (validation)**: mean episode (s, of {cap:g}) over all seeds; the expert's episodes per "
+        "family beside it (the learned models see the same prompts, once per training seed).",
+        "",
+        _markdown(pd.DataFrame(rows)),
+        "",
+    ]
 
 
 def _stress_protocol(x: _Inputs) -> list[str]:

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from hmg.config import Params, RolloutConfig, StudyConfig, TrainConfig, load_params, run_name
+from hmg.config import LOCOMOTION_FAMILIES, Params, RolloutConfig, StudyConfig, TrainConfig, load_params, run_name
 from hmg.evaluate import metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
@@ -27,6 +27,7 @@ from hmg.mocapact.dataset import clip_frames, describe, read_split, summary
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES
 from hmg.paths import RunPaths
 from hmg.sim import collect
+from hmg.sim.clips import family_of
 from hmg.sim.expert import build_standing
 from hmg.sim.humanoid import Humanoid
 from hmg.sim.quality import expert_quality_table
@@ -126,21 +127,41 @@ def build_data(study: Study, progress: bool = True) -> pd.DataFrame:
     paper = {"small": 51_780, "large": 517_800}  # MoCapAct: 20 / 200 rollouts x 2589 snippets
     rows = []
     for name in ("small", "large"):
-        s = summary(describe(paths.dataset(name), check_episodes=False))
+        infos = describe(paths.dataset(name), check_episodes=False)
+        s = summary(infos)
+        stepping = summary([c for c in infos if family_of(c.clip_id) in LOCOMOTION_FAMILIES])
         rows.append(
             {
                 "set": name,
                 "clips": s["clips"],
+                "stepping clips": stepping["clips"],
                 "snippets": s["snippets"],
                 "episodes": s["episodes"],
                 "transitions": s["transitions"],
+                "stepping share of transitions": stepping["transitions"] / max(s["transitions"], 1),
                 "32-step windows": s["windows"],
                 "paper (MoCapAct) episodes": paper[name],
             }
         )
     table = pd.DataFrame(rows)
-    save_table(table, paths.figures, "datasets", f"Datasets of scale `{params.scale}` beside MoCapAct's.")
+    caption = f"Datasets of scale `{params.scale}` beside MoCapAct's."
+    if not params.data.mocapact_dir:
+        d = params.data
+        moving = [f for f in d.families if f in LOCOMOTION_FAMILIES]
+        still = [f for f in d.families if f not in LOCOMOTION_FAMILIES]
+        counts = {f: d.per_family(f) for f in d.families}
+        caption += (
+            f" The mix: stepping families {_listed(moving, counts)}; in-place families {_listed(still, counts)}"
+            f" (training + validation behaviours). Small holds the first {d.small_rollouts} start- and"
+            f" {d.small_rollouts} random-start rollouts of each of Large's snippets ({d.large_rollouts} of each),"
+            " a nested subset drawn by the same experts with the same noise. MoCapAct's clips are mostly locomotion."
+        )
+    save_table(table, paths.figures, "datasets", caption)
     return table
+
+
+def _listed(families: list[str], counts: dict) -> str:
+    return ", ".join(f"{f} {counts[f][0]} + {counts[f][1]}" for f in families) or "none"
 
 
 def observables_table(study: Study) -> pd.DataFrame:
