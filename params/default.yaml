@@ -22,18 +22,19 @@ data:
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay.
 # Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md),
-# chosen on the in-place set and rerun on this one (75 behaviours): dropout 0.1 with lr 3e-4 under-fits
-# in a short budget (val MSE 0.00133, the worst); fine-tuning at lr 1e-3 beats 3e-4 (0.00112 vs 0.00135).
-# Twice the steps lower the val MSE of fine-tuning (1200: 0.00105) and of scratch training on Large
-# (2000: 0.00100 vs 0.00110) but not their motion completion (13.6 vs 14.6 s, 13.3 vs 13.4 s); the recipe
-# keeps 600 and 1000, the same budget rule for both. Pretraining: 2000 (not swept).
+# chosen on an earlier, in-place set and rerun on this one (one seed per point): dropout 0.1 with lr 3e-4
+# under-fits in a short budget (val MSE 0.00157, the worst); fine-tuning at lr 1e-3 beats 3e-4 (0.00134 vs
+# 0.00170). Twice the steps lower the val MSE of fine-tuning (1200: 0.00108) and of scratch training on
+# Large (2000: 0.00081 vs 0.00114) and here also lengthen their validation episodes (6.7 vs 5.6 s, 8.9 vs
+# 7.7 s); the recipe still keeps the earlier set's 600 and 1000 steps, where episodes did not lengthen.
+# Pretraining: 2000 (not swept).
 # Pretraining runs alone (2 threads); the other runs train study.jobs at a time with one thread each.
 train:
   common: {preset: micro, dropout: 0.0, steps: 2000, batch_size: 64, lr: 1.0e-3, schedule: cosine,
            warmup: 100, min_lr_ratio: 0.1, weight_decay: 0.1, val_interval: 200, val_windows: 2048,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
   pretrain: {data: large, steps: 2000, threads: 2}
-  finetune: {data: small, lr: 1.0e-3, steps: 600, freeze: none}   # 1200: lower val MSE, shorter episodes
+  finetune: {data: small, lr: 1.0e-3, steps: 600, freeze: none}   # 1200: lower val MSE and longer episodes
   scratch: {data: large, steps: 1000}                             # Large, Small and the memoryless model
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
