@@ -304,6 +304,11 @@ class StudyConfig:
     """Episodes per behaviour in the stress protocols (the pushes: every behaviour)."""
     continuation_seconds: float = 3.0
     """The continuation metric: joint error to the reference over this long after the prompt."""
+    scaling_rollouts: tuple[int, ...] = ()
+    """The data-scaling curve: rollouts per snippet (start- and random-start ones together) of each
+    from-scratch size, nested subsets of Large (Small and Large among them); empty: no curve."""
+    finetune_rollouts: tuple[int, ...] = ()
+    """... of each size fine-tuned from the one pretraining run (HMG on Small and on its shares)."""
 
     def __post_init__(self):
         require(
@@ -312,6 +317,10 @@ class StudyConfig:
                 for k, v in (("seeds", self.seeds), ("ablation_seeds", self.ablation_seeds))
             ),
             *at_least(self, 1, "jobs", "train_prompts", "val_prompts", "stress_prompts"),
+            *(
+                (_distinct(v) and all(r > 0 for r in v), f"{k}: {v}, expected distinct rollout counts > 0")
+                for k, v in (("scaling_rollouts", self.scaling_rollouts), ("finetune_rollouts", self.finetune_rollouts))
+            ),
             *positive(self, "push_seconds", "continuation_seconds"),
             *at_least(self, 0, "long_noise"),
             (all(p > 0 for p in self.pushes), f"pushes: {self.pushes}, expected impulses > 0"),
@@ -335,11 +344,19 @@ class CalibrationConfig:
     """Validation episodes per behaviour and point."""
     points: tuple[dict, ...] = ()
     """One training run each: a regime, a data set, and TrainConfig overrides (lr, dropout, steps, ...)."""
+    budgets: tuple[int, ...] = ()
+    """Candidates for the budget N (train.budget): Small and Large trained from scratch for N steps each."""
+    minutes: float = 0.0
+    """The time budget: the study's training at N, estimated from the runs' pace, must fit in this many
+    minutes (0: no limit)."""
+    tolerance: float = 0.01
+    """A validation MSE improves when it falls by more than this share."""
 
     def __post_init__(self):
         require(
             *at_least(self, 1, "jobs", "prompts"),
-            *at_least(self, 0, "push"),
+            *at_least(self, 0, "push", "minutes", "tolerance"),
+            (all(n > 0 for n in self.budgets), f"budgets: {self.budgets}, expected step counts > 0"),
         )
         for i, point in enumerate(self.points):
             require(({"regime", "data"} <= set(point), f"points[{i}]: {point}, expected a regime and a data set"))
@@ -347,6 +364,16 @@ class CalibrationConfig:
 
 
 TRAIN_SECTIONS = ("common", *REGIMES)
+# The paper's budget rule (its Table 1): pretraining and both from-scratch baselines take the same N
+# optimiser steps (2 M), fine-tuning N/5 (400 K). train.budget sets N for a scale.
+BUDGET_DIVISOR = {"pretrain": 1, "scratch": 1, "finetune": 5}
+
+
+def budget_steps(budget: int, regime: str) -> int:
+    """A regime's optimiser steps under the budget rule."""
+    return max(1, budget // BUDGET_DIVISOR[regime])
+
+
 SECTIONS = ("scale", "data", "train", "rollout", "study", "calibration")
 
 
@@ -361,13 +388,20 @@ class Params:
     train: dict = dataclasses.field(default_factory=dict)
     """train.common, train.pretrain, train.finetune, train.scratch: TrainConfig fields (checked when
     loaded); `train_config` combines them into one run's configuration."""
+    budget: int | None = None
+    """train.budget: N, the optimiser steps of pretraining and of every from-scratch run; fine-tuning
+    takes N/5 (BUDGET_DIVISOR). None: each regime's own `steps`."""
     rollout: RolloutConfig = RolloutConfig()
     study: StudyConfig = StudyConfig()
     calibration: CalibrationConfig = CalibrationConfig()
 
     def train_config(self, regime: str, source: str = "", **overrides) -> TrainConfig:
-        """train.common, then train.<regime>, then `overrides` (from `source`, named in errors)."""
-        values = {**self.train.get("common", {}), **self.train.get(regime, {}), **overrides, "regime": regime}
+        """train.common, then train.<regime> (its steps from train.budget), then `overrides` (from
+        `source`, named in errors)."""
+        values = {**self.train.get("common", {}), **self.train.get(regime, {})}
+        if self.budget is not None:
+            values["steps"] = budget_steps(self.budget, regime)
+        values |= {**overrides, "regime": regime}
         return build_config(TrainConfig, values, f"{self.path}: train.{regime}{source}")
 
     def rollout_config(self, source: str = "", **overrides) -> RolloutConfig:
@@ -497,20 +531,35 @@ def load_params(scale_or_path: str) -> Params:
     section = lambda name: {} if raw.get(name) is None else raw[name]  # noqa: E731
     train = section("train")
     if not isinstance(train, dict):
-        raise ValueError(f"{path}: train: {_shown(train)}, expected a mapping of {', '.join(TRAIN_SECTIONS)}")
+        raise ValueError(f"{path}: train: {_shown(train)}, expected a mapping of budget, {', '.join(TRAIN_SECTIONS)}")
+    budget = train.pop("budget", None)
+    if budget is not None and not (isinstance(budget, int) and not isinstance(budget, bool) and budget > 0):
+        raise ValueError(f"{path}: train.budget: {_shown(budget)}, expected an integer > 0 (optimiser steps)")
     unknown = [k for k in train if k not in TRAIN_SECTIONS]
     if unknown:
-        raise ValueError(f"{path}: train: unknown section {unknown[0]!r}, expected some of {', '.join(TRAIN_SECTIONS)}")
+        raise ValueError(
+            f"{path}: train: unknown section {unknown[0]!r}, expected some of budget, {', '.join(TRAIN_SECTIONS)}"
+        )
     train = {name: check_section(TrainConfig, value or {}, f"{path}: train.{name}") for name, value in train.items()}
+    if budget is not None:
+        fixed = [name for name, values in train.items() if "steps" in values]
+        if fixed:
+            raise ValueError(
+                f"{path}: train.{fixed[0]}: steps: {train[fixed[0]]['steps']}, but train.budget ({budget}) sets every "
+                "regime's steps (pretraining and scratch N, fine-tuning N/5); remove one of them"
+            )
     for regime in REGIMES:  # ranges now, not when a run starts; a fine-tuning run's init comes at run time
         values = {"init": "(at run time)"} if regime == "finetune" else {}
         values |= {**train.get("common", {}), **train.get(regime, {}), "regime": regime}
+        if budget is not None:
+            values["steps"] = budget_steps(budget, regime)
         build_config(TrainConfig, values, f"{path}: train.common + train.{regime}")
     return Params(
         scale=scale,
         path=str(path),
         data=build_config(DataConfig, section("data"), f"{path}: data"),
         train=train,
+        budget=budget,
         rollout=build_config(RolloutConfig, section("rollout"), f"{path}: rollout"),
         study=build_config(StudyConfig, section("study"), f"{path}: study"),
         calibration=build_config(CalibrationConfig, section("calibration"), f"{path}: calibration"),

@@ -20,22 +20,21 @@ data:
   workers: 2
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
-# parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay.
-# Learning rates, dropout and step counts per regime come from `make calibrate` (figures/calibration.md),
-# chosen on an earlier, in-place set and rerun on this one (one seed per point): dropout 0.1 with lr 3e-4
-# under-fits in a short budget (val MSE 0.00157, the worst); fine-tuning at lr 1e-3 beats 3e-4 (0.00134 vs
-# 0.00170). Twice the steps lower the val MSE of fine-tuning (1200: 0.00108) and of scratch training on
-# Large (2000: 0.00081 vs 0.00114) and here also lengthen their validation episodes (6.7 vs 5.6 s, 8.9 vs
-# 7.7 s); the recipe still keeps the earlier set's 600 and 1000 steps, where episodes did not lengthen.
-# Pretraining: 2000 (not swept).
+# parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 with warm-up and cosine decay
+# (`make calibrate`, figures/calibration.md: dropout 0.1 with lr 3e-4 under-fits in a short budget, val MSE
+# 0.00157, the worst; fine-tuning at lr 1e-3 beats 3e-4, 0.00134 vs 0.00170).
+# The budget rule is the paper's: pretraining and every from-scratch run take N steps, fine-tuning N/5.
+# N comes from `make calibrate` (figures/calibration_budget.md): the smallest N at which Small's validation
+# MSE has stopped improving while Large's still improves, among those whose study trains within 30 min.
 # Pretraining runs alone (2 threads); the other runs train study.jobs at a time with one thread each.
 train:
-  common: {preset: micro, dropout: 0.0, steps: 2000, batch_size: 64, lr: 1.0e-3, schedule: cosine,
+  budget: 1200
+  common: {preset: micro, dropout: 0.0, batch_size: 64, lr: 1.0e-3, schedule: cosine,
            warmup: 100, min_lr_ratio: 0.1, weight_decay: 0.1, val_interval: 200, val_windows: 2048,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
-  pretrain: {data: large, steps: 2000, threads: 2}
-  finetune: {data: small, lr: 1.0e-3, steps: 600, freeze: none}   # 1200: lower val MSE and longer episodes
-  scratch: {data: large, steps: 1000}                             # Large, Small and the memoryless model
+  pretrain: {data: large, threads: 2}
+  finetune: {data: small, lr: 1.0e-3, freeze: none}
+  scratch: {data: large}                    # Large, Small, the memoryless model and the scaling curve
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
 rollout: {max_steps: 500, batch_size: 64, workers: 2, seed: 0}
@@ -52,9 +51,15 @@ study:
   long_noise: 0.2           # with 0.1 every learned policy stood 60 s (the expert 17 %)
   stress_prompts: 1         # 80 behaviours x 3 seeds = 240 episodes per model and condition
   continuation_seconds: 3.0
+  # The data-scaling curve, rollouts per snippet (Small 4, Large 40): 20x in transitions from scratch,
+  # and HMG fine-tuned on 1/4, 1/2 and all of Small.
+  scaling_rollouts: [2, 4, 10, 20, 40]
+  finetune_rollouts: [1, 2, 4]
 # make calibrate: one seed per point, the remaining train parameters as above.
 calibration:
   jobs: 2
+  budgets: [600, 1200, 2400]
+  minutes: 30
   push: 20.0
   prompts: 2
   points:

@@ -8,11 +8,12 @@ data:
 # dropout 0.1, batch 256, AdamW (0.9, 0.95), weight decay 0.1, clip 1.0, no schedule, validation every
 # 50 k steps. The paper pretrains for 2 M steps at lr 3e-6 and fine-tunes for 400 k steps at 3e-7.
 train:
-  common: {preset: paper, steps: 2000000, batch_size: 256, lr: 3.0e-6, schedule: constant, warmup: 0,
+  budget: 2000000      # pretraining and both baselines 2 M steps, fine-tuning 400 K (the paper's Table 1)
+  common: {preset: paper, batch_size: 256, lr: 3.0e-6, schedule: constant, warmup: 0,
            weight_decay: 0.1, grad_clip: 1.0, loss: gaussian_nll, upsample: true, val_interval: 50000,
            val_windows: 65536, checkpoint_interval: 20000, log_interval: 100, threads: 8}
   pretrain: {data: large, loss: mse}
-  finetune: {data: small, steps: 400000, lr: 3.0e-7}
+  finetune: {data: small, lr: 3.0e-7}
   scratch: {data: large}
 # MoCapAct's evaluation: 100 episodes per clip snippet, 500 steps, dropout on (--nodeterministic).
 rollout: {episodes_per_clip: 100, max_steps: 500, dropout: true, batch_size: 64, workers: 8}

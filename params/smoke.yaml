@@ -11,16 +11,18 @@ data:
   seed: 0
   workers: 2
 train:
-  common: {preset: nano, steps: 60, batch_size: 16, lr: 1.0e-3, warmup: 10, val_interval: 30,
+  budget: 60
+  common: {preset: nano, batch_size: 16, lr: 1.0e-3, warmup: 10, val_interval: 30,
            val_windows: 256, checkpoint_interval: 30, log_interval: 10, obs_var_floor: 1.0e-4}
   pretrain: {data: large}
   finetune: {data: small, lr: 3.0e-4}
   scratch: {data: large}
 rollout: {max_steps: 80, batch_size: 4, workers: 2}
 study: {seeds: [0, 1], ablation_seeds: [0], jobs: 2, train_prompts: 1, val_prompts: 2, pushes: [10, 30],
-        push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6}
+        push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6,
+        scaling_rollouts: [1, 2, 4], finetune_rollouts: [1, 2]}
 calibration:
   jobs: 2
+  budgets: [20]
   points:
-    - {regime: scratch, data: small, steps: 20}
     - {regime: finetune, data: small, steps: 20}

@@ -5,6 +5,7 @@ import ast
 import json
 from pathlib import Path
 
+import pandas as pd
 import papermill
 import pytest
 import yaml
@@ -88,6 +89,43 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     assert "**Per family (validation)**" in report and "| squat " in report and "| all " in report
     assert "The mix: stepping families none; in-place families stand 1 + 1, wave 1 + 1, squat 1 + 1" in report
     assert "stepping share of transitions" in (figures / "datasets.md").read_text()
+    # The study in the paper's regime: the report opens with the premise, under the budget rule.
+    assert report.index("## The premise") < report.index("## Scale") < report.index("## The paper's protocol")
+    assert "N = 60 optimiser steps, fine-tuning N/5 = 12" in report
+    models = pd.read_csv(figures / "models.csv")
+    assert set(models[models.regime == "scratch"].steps) == {60} and set(models[models.regime == "finetune"].steps) == {
+        12
+    }
+    assert (models.epochs > 0).all()
+    scaling = pd.read_csv(figures / "scaling.csv")
+    assert list(scaling.columns[:1]) == ["regime"] and {
+        "rollouts_per_snippet",
+        "transitions",
+        "seeds",
+        "episodes",
+        "protocol",
+        "split",
+        "mean_length_s",
+        "low",
+        "high",
+    } <= set(scaling.columns)
+    assert set(scaling.protocol) == {"paper", "push", "noise"} and set(scaling.regime) == {"scratch", "finetune"}
+    paper = scaling[(scaling.protocol == "paper") & (scaling.regime == "scratch")].sort_values("rollouts_per_snippet")
+    assert list(paper.rollouts_per_snippet) == [1, 2, 4] and paper.transitions.is_monotonic_increasing
+    assert (scaling.low <= scaling.mean_length_s).all() and (scaling.mean_length_s <= scaling.high).all()
+    worth = pd.read_csv(figures / "data_worth.csv")
+    assert {"fraction", "transitions", "multiplier", "low", "high"} <= set(worth.columns) and len(worth) == 2
+    assert set(worth.relation) <= {"=", "<", ">"} and (worth.multiplier > 0).all()
+    claims = pd.read_csv(figures / "claims.csv")
+    assert list(claims.columns) == ["claim", "protocol", "split", "a", "b", "p", "verdict"]
+    assert {"premise", "data_efficiency", "as_long_as_large", "context_matters"} <= set(claims.claim)
+    assert set(claims.protocol) <= {"paper", "push", "noise", "continuation", "scores"}
+    assert set(claims.verdict) <= {"supported", "contradicted", "not supported", "untestable"}
+    premise = claims[claims.claim == "premise"].set_index(["protocol", "split"]).verdict
+    for row in claims[claims.claim == "data_efficiency"].itertuples():
+        if premise[(row.protocol, row.split)] != "supported":
+            assert row.verdict == "untestable", row
+    assert (figures / "scaling.png").exists() and (figures / "feedback_gains.md").exists()
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(
             str(NOTEBOOKS[0]),

@@ -8,6 +8,7 @@
 
 from hmg.study.parameters import check_parameters
 from hmg.study.report import write_report
+from hmg.study.scaling import data_worth, scaling_names, scaling_table
 from hmg.study.steps import (
     MAIN,
     MODELS,
@@ -20,6 +21,7 @@ from hmg.study.steps import (
     episode_length_tables,
     evaluate_models,
     evaluate_stress,
+    feedback_gains,
     humanoid_picture,
     learning_curves_figure,
     models_table,
@@ -43,10 +45,12 @@ __all__ = [
     "build_data",
     "check_parameters",
     "continuation_table",
+    "data_worth",
     "dataset_size_figure",
     "episode_length_tables",
     "evaluate_models",
     "evaluate_stress",
+    "feedback_gains",
     "humanoid_picture",
     "learning_curves_figure",
     "models_table",
@@ -56,6 +60,8 @@ __all__ = [
     "prediction_scores_table",
     "pretraining_curve",
     "qualitative_figure",
+    "scaling_names",
+    "scaling_table",
     "stress_figures",
     "train_model",
     "train_models",

@@ -9,6 +9,13 @@ on the validation behaviours (the paper's protocol, 15 s), and the share still s
 the pelvis (the stress protocol, where the paper's protocol saturates). Fine-tuning points start from the
 study's own pretraining run. The table and figure go to the scale's figures (`calibration.*`); the
 chosen recipe is then written into the params file by hand, and the report quotes the table.
+
+The budget N (train.budget) is chosen from calibration.budgets by the paper's regime: Small and Large
+trained from scratch for N steps, N is the smallest budget at which Small's validation MSE has stopped
+improving over the last third of its run while Large's still improves, among the budgets whose study
+(every training run at N and N/5, estimated from these runs' pace) fits calibration.minutes. Where no
+budget meets the rule, the largest that fits is chosen and the table says the rule is not met
+(`calibration_budget.*`).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from hmg.config import budget_steps
 from hmg.evaluate import metrics
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
@@ -38,11 +46,24 @@ def train_point(study: Study, point: dict) -> dict:
     return train(cfg, study.paths.calibration / point_name(point), study.paths, progress=False)
 
 
+def budget_point(data: str, steps: int) -> dict:
+    """A budget run: from scratch for `steps`, validated 24 times (the rule reads its last third)."""
+    return {"regime": "scratch", "data": data, "steps": steps, "val_interval": max(1, steps // 24)}
+
+
+def budget_points(study: Study) -> list[dict]:
+    return [budget_point(d, n) for n in study.params.calibration.budgets for d in SETS]
+
+
 def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     section, paths = study.params.calibration, study.paths
     points, push = section.points, section.push
-    if not points:
-        raise ValueError(f"{study.params.path}: calibration.points is empty; nothing to sweep")
+    if not points and not section.budgets:
+        raise ValueError(f"{study.params.path}: calibration.points and budgets are empty; nothing to sweep")
+    budget = [p for p in budget_points(study) if p not in points]
+    in_parallel(train_point, [(study, p) for p in budget], section.jobs, "budget runs", progress)
+    if section.budgets:
+        budget_table(study)
     if any(p.get("regime") == "finetune" for p in points):
         train_model(study, PRETRAIN, 0, progress)
     records = in_parallel(train_point, [(study, p) for p in points], section.jobs, "calibration runs", progress)
@@ -79,6 +100,8 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
             }
         )
     table = pd.DataFrame(rows)
+    if table.empty:
+        return table
     save_table(
         table,
         paths.figures,
@@ -108,4 +131,89 @@ def _figure(table: pd.DataFrame, push: float):
         ax.tick_params(axis="x", rotation=70, labelsize=7)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    return fig
+
+
+SETS = ("small", "large")
+
+
+def last_third_gain(log: list[dict], steps: int) -> float:
+    """How much the last third of a run lowered its best validation MSE, as a share of the best before."""
+    val = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
+    before = min((v for step, v in val if step <= 2 * steps / 3), default=np.nan)
+    after = min((v for step, v in val if step > 2 * steps / 3), default=np.nan)
+    return float((before - min(before, after)) / before)
+
+
+def study_runs(study: Study) -> tuple[int, int]:
+    """(runs of N steps, runs of N/5 steps) that the study trains, pretraining included."""
+    counts = {"scratch": 1, "finetune": 0}
+    for name, spec in study.models.items():
+        counts[spec.regime] += len(study.seeds_of(name))
+    return counts["scratch"], counts["finetune"]
+
+
+def budget_table(study: Study) -> pd.DataFrame:
+    """`calibration_budget.*`: per candidate N, how Small's and Large's validation MSE move over the last third
+    of their runs, the study's estimated training time, and the chosen N."""
+    section, paths, params = study.params.calibration, study.paths, study.params
+    full, short = study_runs(study)
+    jobs = max(1, study.config.jobs)
+    rows, logs = [], {}
+    for n in sorted(section.budgets):
+        row = {"N": n, "fine-tuning N/5": budget_steps(n, "finetune")}
+        pace = []
+        for data in SETS:
+            run = paths.calibration / point_name(budget_point(data, n))
+            log, record = read_jsonl(run / "log.jsonl"), json.loads((run / "record.json").read_text())
+            logs[(data, n)] = log
+            config = json.loads((run / "config.json").read_text())
+            row[f"{data}: best val MSE"] = record["best_val_mse"]
+            row[f"{data}: at step"] = record["best_step"]
+            row[f"{data}: epochs"] = n * config["train"]["batch_size"] / config["train_windows"]
+            row[f"{data}: last-third gain"] = last_third_gain(log, n)
+            pace.append(record["wall_s"] / n)
+        row["small stopped"] = row["small: last-third gain"] <= section.tolerance
+        row["large improves"] = row["large: last-third gain"] > section.tolerance
+        row["study training (min, est.)"] = float(np.mean(pace)) * (full * n + short * n / 5) / jobs / 60
+        row["fits the time budget"] = not section.minutes or row["study training (min, est.)"] <= section.minutes
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    fits = table[table["fits the time budget"]]
+    meets = fits[fits["small stopped"] & fits["large improves"]]
+    chosen = meets["N"].min() if len(meets) else (fits["N"].max() if len(fits) else table["N"].min())
+    table["chosen"] = table["N"] == chosen
+    rule_met = bool(len(meets))
+    verdict = (
+        f"N = {chosen} meets the rule."
+        if rule_met
+        else f"No budget meets the rule within the time budget: N = {chosen}, the largest that fits, is chosen, and "
+        "Small's validation MSE still improves at its end there, so Small is not yet past its data."
+    )
+    save_table(
+        table,
+        paths.figures,
+        "calibration_budget",
+        f"The budget N, scale `{study.scale}` (`make calibrate`): MoCapAct-Small and MoCapAct-Large from scratch for N "
+        f"steps each (one seed). The paper's regime: Small's validation MSE has stopped improving over the last third "
+        f"of its run (gain <= {section.tolerance:.0%}) while Large's still improves; the study trains {full} runs of "
+        f"N steps and {short} of N/5 ({jobs} at a time), estimated from these runs' pace against a time budget of "
+        f"{section.minutes:g} min. {verdict} params/{study.scale}.yaml has train.budget = {params.budget}.",
+    )
+    save_figure(_budget_figure(logs, sorted(section.budgets), chosen), paths.figures, "calibration_budget")
+    return table
+
+
+def _budget_figure(logs: dict, budgets: list[int], chosen: int):
+    fig, axes = plt.subplots(1, len(budgets), figsize=(3.6 * len(budgets), 3.4), squeeze=False, sharey=True)
+    for ax, n in zip(axes[0], budgets):
+        for data, style in zip(SETS, (":", "-")):
+            val = [(e["step"], e["val_mse"]) for e in logs[(data, n)] if "val_mse" in e]
+            ax.plot(*zip(*val), style, marker="o", ms=3, label=f"{data}")
+        ax.axvspan(2 * n / 3, n, color="grey", alpha=0.12, label="last third")
+        ax.set(title=f"N = {n}" + (" (chosen)" if n == chosen else ""), xlabel="optimiser step", yscale="log")
+        ax.grid(alpha=0.3, which="both")
+    axes[0, 0].set_ylabel("validation MSE (from scratch)")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
     return fig

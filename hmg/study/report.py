@@ -9,7 +9,7 @@ from functools import cached_property
 import numpy as np
 import pandas as pd
 
-from hmg.config import LOCOMOTION_FAMILIES
+from hmg.config import LOCOMOTION_FAMILIES, budget_steps
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
@@ -28,8 +28,33 @@ def _markdown(df: pd.DataFrame) -> str:
     return df.to_markdown(index=False, floatfmt=".3g")
 
 
+# The claims: id -> statement (the paper's first, then ours).
+CLAIMS = {
+    "premise": "MoCapAct-Large outlasts MoCapAct-Small: ten times the data helps a model trained from scratch",
+    "data_efficiency": "HMG outlasts MoCapAct-Small: pretraining on observations makes the action data go further",
+    "as_long_as_large": "HMG controls about as long as MoCapAct-Large (not significantly shorter)",
+    "fractions_between": "HMG on ¼ and ½ of Small lies between MoCapAct-Small and MoCapAct-Large",
+    "small_fails_beyond_5s": "MoCapAct-Small cannot generate beyond about 5 s",
+    "scores_at_least_large": "HMG's FID, ADE and FDE are at least as good as MoCapAct-Large's",
+    "div_vs_real": "HMG's DIV deviates from Real's (paper: 8.22 vs 7.53)",
+    "context_matters": "The GPT's context matters: MoCapAct-Large continues the prompt better than the memoryless GPT",
+    "context_robust": "Ours: the GPT's context makes MoCapAct-Large more robust than the memoryless GPT",
+    "pretraining_continuation": "Ours: pretraining helps the continuation (HMG closer to the reference than Small)",
+    "small_robust_to_noise": "Ours: MoCapAct-Small is more robust to execution noise than MoCapAct-Large",
+}
+# Claims about data efficiency only mean something where more data helps from scratch on the same measure.
+GATED_ON_PREMISE = ("data_efficiency", "fractions_between")
+PROTOCOLS = {
+    "paper": "the paper's protocol",
+    "push": "stress: pushes",
+    "noise": "stress: long horizon, execution noise",
+    "continuation": "continuation after the prompt",
+    "scores": "motion prediction scores",
+}
+
+
 class _Claims:
-    """The verdict table: one row per (claim, protocol) with the evidence and a permutation p-value."""
+    """The verdict table: one row per (claim, protocol, split) with the evidence and a permutation p-value."""
 
     def __init__(self, records: dict):
         self.records, self.rows = records, []
@@ -47,6 +72,7 @@ class _Claims:
         self,
         claim: str,
         protocol: str,
+        split: str,
         a: str,
         b: str,
         condition,
@@ -69,13 +95,23 @@ class _Claims:
             f"{a} {ma:.3g} [{la:.3g}, {ha:.3g}] vs {b} {mb:.3g} [{lb:.3g}, {hb:.3g}] {unit} "
             f"({len(ga)} vs {len(gb)} seeds, {len(va)} vs {len(vb)} episodes)"
         )
-        self.add(claim, protocol, evidence, f"{p:.2g}", ok, contradicted=ma != mb and not a_ahead and p < 0.05)
+        contradicted = ma != mb and not a_ahead and p < 0.05
+        self.add(claim, protocol, split, evidence, ma, mb, p, ok, contradicted)
 
     def add(
-        self, claim: str, protocol: str, evidence: str, p: str, supported: bool | None, contradicted: bool = False
+        self,
+        claim: str,
+        protocol: str,
+        split: str,
+        evidence: str,
+        a: float,
+        b: float,
+        p: float,
+        supported: bool | None,
+        contradicted: bool = False,
     ) -> None:
         verdict = (
-            "not testable here"
+            "untestable"
             if supported is None
             else "supported"
             if supported
@@ -84,12 +120,32 @@ class _Claims:
             else "not supported"
         )
         self.rows.append(
-            {"claim": claim, "protocol": protocol, "our evidence (95 % CI)": evidence, "p": p, "verdict": verdict}
+            {
+                "claim": claim,
+                "protocol": protocol,
+                "split": split,
+                "a": float(a),
+                "b": float(b),
+                "p": float(p),
+                "verdict": verdict,
+                "evidence": evidence,
+            }
         )
 
+    def gate(self) -> None:
+        """A data-efficiency verdict is untestable where the premise does not hold on its protocol and split."""
+        premise = {(r["protocol"], r["split"]): r["verdict"] for r in self.rows if r["claim"] == "premise"}
+        for r in self.rows:
+            held = premise.get((r["protocol"], r["split"]))
+            if r["claim"] in GATED_ON_PREMISE and held != "supported":
+                r["evidence"] += (
+                    f"; untestable: the premise is {held or 'not measured'} here ({r['verdict']} otherwise)"
+                )
+                r["verdict"] = "untestable"
+
     def table(self) -> pd.DataFrame:
-        """The rows grouped by claim, in the order the claims first appear."""
-        order = list(dict.fromkeys(r["claim"] for r in self.rows))
+        """The rows grouped by claim in CLAIMS' order, with their statements."""
+        order = list(CLAIMS)
         return pd.DataFrame(sorted(self.rows, key=lambda r: order.index(r["claim"])))
 
 
@@ -118,23 +174,32 @@ class _Inputs:
 
 
 def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None) -> str:
-    """Write `REPORT.md` into the study's figures; returns its text. `scores` is the motion-prediction
-    table of `steps.prediction_scores_table` (validation)."""
+    """Write `REPORT.md` and `claims.csv` into the study's figures; returns the report's text. `scores` is
+    the motion-prediction table of `steps.prediction_scores_table` (validation)."""
     x = _Inputs(study, records, scores)
-    claims = _claims(x)
+    claims = _claims(x).table()
+    if len(claims):
+        write_text(
+            study.figures / "claims.csv",
+            claims[["claim", "protocol", "split", "a", "b", "p", "verdict"]].to_csv(index=False),
+        )
     lines = [
         *_introduction(x),
+        *_premise(x, claims),
+        *_scale(x),
         *_paper_protocol(x),
-        *_stress_protocol(x),
+        *_scaling(x),
+        *_stress_protocol(x, claims),
         *_prediction_scores(x),
         "## The paper's claims, and ours",
         "",
-        '*supported*: the direction the paper states and p < 0.05 (for "about as long" and "at least as '
-        'good": not significantly worse); *contradicted*: the opposite direction with p < 0.05; *not '
-        "supported*: this run does not support the claim at this scale (no significant difference, or a "
-        "saturated protocol).",
+        '*supported*: the direction the claim states and p < 0.05 (for "about as long" and "at least as good": '
+        "not significantly worse); *contradicted*: the opposite direction with p < 0.05; *not supported*: no "
+        "significant difference, or a saturated protocol; *untestable*: the comparison cannot tell here (a "
+        "data-efficiency claim where the premise does not hold on the same protocol and split). `a` and `b` are "
+        "the two sides' values (`claims.csv`).",
         "",
-        _markdown(claims.table()) if claims.rows else "(no claims could be tested)",
+        _claims_markdown(claims) if len(claims) else "(no claims could be tested)",
         "",
     ]
     text = "\n".join(lines)
@@ -142,20 +207,56 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
     return text
 
 
+def _claims_markdown(claims: pd.DataFrame) -> str:
+    shown = claims.assign(
+        claim=[f"`{c}`: {CLAIMS[c]}" for c in claims["claim"]],
+        protocol=[PROTOCOLS[p] for p in claims["protocol"]],
+        p=["–" if np.isnan(p) else f"{p:.2g}" for p in claims["p"]],
+    )
+    return _markdown(shown[["claim", "protocol", "split", "evidence", "p", "verdict"]])
+
+
 def _introduction(x: _Inputs) -> list[str]:
     cfg = x.study.config
-    calibration = x.read("calibration")
     return [
         f"# Report, scale `{x.study.scale}`",
         "",
         "Generated by the pipeline from its own runs. The paper's values are for the real MoCapAct data (about "
         "520 k rollouts), a 57 M-parameter GPT and 63 validation clips; ours for this scale's own data and model, "
         f"listed below. Training seeds: {list(cfg.seeds)} for HMG, MoCapAct-Large and MoCapAct-Small, "
-        f"{list(cfg.ablation_seeds)} for HMG on ¼ and ½ of Small and for the memoryless baseline; one pretraining "
-        "run serves every fine-tuning seed. All models see the same prompts (paired episodes). Intervals are "
-        "95 % bootstrap intervals that resample training seeds, then episodes; p-values are two-sided "
-        "permutation tests over the pooled episodes.",
+        f"{list(cfg.ablation_seeds)} for the other sizes of the scaling curve (HMG on ¼ and ½ of Small among "
+        "them) and for the memoryless baseline; one pretraining run serves every fine-tuning seed. All models see "
+        "the same prompts (paired episodes). Intervals are 95 % bootstrap intervals that resample training seeds, "
+        "then episodes; p-values are two-sided permutation tests over the pooled episodes.",
         "",
+    ]
+
+
+def _premise(x: _Inputs, claims: pd.DataFrame) -> list[str]:
+    """The report opens with the premise: without it no comparison with MoCapAct-Small speaks to data efficiency."""
+    budget = x.study.params.budget
+    rule = (
+        f"Every model trains under the paper's budget rule: pretraining and each from-scratch run N = {budget} "
+        f"optimiser steps, fine-tuning N/5 = {budget_steps(budget, 'finetune')} (the paper: 2 M and 400 K). "
+        if budget is not None
+        else "This scale sets each regime's steps itself (no train.budget). "
+    )
+    rows = claims[claims["claim"] == "premise"] if len(claims) else claims
+    return [
+        "## The premise: does ten times the data help a model trained from scratch?",
+        "",
+        rule + "Only where MoCapAct-Large outlasts MoCapAct-Small can a comparison of HMG with MoCapAct-Small say "
+        "anything about data efficiency; elsewhere those verdicts are *untestable*.",
+        "",
+        _markdown(rows[["protocol", "split", "evidence", "p", "verdict"]]) if len(rows) else "(not measured)",
+        "",
+        *([x.read("calibration_budget"), ""] if x.read("calibration_budget") else []),
+    ]
+
+
+def _scale(x: _Inputs) -> list[str]:
+    calibration = x.read("calibration")
+    return [
         "## Scale",
         "",
         x.read("datasets"),
@@ -164,6 +265,28 @@ def _introduction(x: _Inputs) -> list[str]:
         "## Calibration of the recipe (`make calibrate`)",
         "",
         calibration or "The sweep has not been run at this scale (`make calibrate SCALE=…`).",
+        "",
+    ]
+
+
+def _scaling(x: _Inputs) -> list[str]:
+    """The data-scaling curve and the data worth of pretraining (written by the dataset-size notebook)."""
+    scaling, worth = x.read("scaling"), x.read("data_worth")
+    if not scaling:
+        return []
+    return [
+        "## Data scaling and the data worth of pretraining",
+        "",
+        "![scaling](scaling.png)",
+        "",
+        scaling,
+        "",
+        "How much from-scratch data is pretraining worth? For each fine-tuned model, the from-scratch training set "
+        "that lasts as long on the paper's protocol, as a multiple of the set it was fine-tuned on. The paper's "
+        "question, whether pretraining on observations stands in for action data, is answered by a multiplier "
+        "above 1.",
+        "",
+        worth,
         "",
     ]
 
@@ -244,7 +367,7 @@ def _per_family(x: _Inputs, cap: float) -> list[str]:
     ]
 
 
-def _stress_protocol(x: _Inputs) -> list[str]:
+def _stress_protocol(x: _Inputs, claims: pd.DataFrame) -> list[str]:
     stress = stress_tables(x.study, x.records, x.present)
     if not stress:
         return []
@@ -266,6 +389,45 @@ def _stress_protocol(x: _Inputs) -> list[str]:
         ]
     if "long" in stress:
         lines += [x.read("stress_long"), ""]
+    lines += _noise_reversal(x, claims)
+    return lines
+
+
+def _noise_reversal(x: _Inputs, claims: pd.DataFrame) -> list[str]:
+    """Is MoCapAct-Small more robust to execution noise than MoCapAct-Large, and do the feedback gains say why?"""
+    rows = claims[claims["claim"] == "small_robust_to_noise"] if len(claims) else claims
+    gains = x.read("feedback_gains")
+    if not len(rows):
+        return []
+    row = rows.iloc[0]
+    held = row["verdict"] == "supported"
+    lines = [
+        "**Is Small more robust to execution noise than Large?** "
+        + (
+            f"Yes at this budget ({row['evidence']}, p = {row['p']:.2g})."
+            if held
+            else f"Not at this budget ({row['evidence']}, p = {row['p']:.2g}: {row['verdict']})."
+        ),
+        "",
+    ]
+    if gains:
+        table = pd.read_csv(x.study.figures / "feedback_gains.csv").set_index("model")
+        if {"MoCapAct-Small", "MoCapAct-Large"} <= set(table.index):
+            small, large = (table.loc[n, "gain (all)"] for n in ("MoCapAct-Small", "MoCapAct-Large"))
+            lines += [
+                f"The policies' feedback gains (below): MoCapAct-Small {small:.3g}, MoCapAct-Large {large:.3g}. "
+                + (
+                    "Small answers its observation more weakly, so it amplifies the noise less: a policy that reacts "
+                    "less falls less under random kicks, though it continues the prompt worse."
+                    if held and small < large
+                    else "The gains do not explain a difference in robustness here."
+                    if held
+                    else "The gains are given for reference."
+                ),
+                "",
+                gains,
+                "",
+            ]
     return lines
 
 
@@ -307,84 +469,23 @@ def _prediction_scores(x: _Inputs) -> list[str]:
 
 
 def _claims(x: _Inputs) -> _Claims:
-    """The verdicts: the scores' claims, then each protocol's comparisons."""
+    """The verdicts: each protocol's comparisons, the scores' claims, then the gate on the premise."""
     records, cfg, cap, present = x.records, x.study.config, x.study.params.cap_seconds, x.present
     claims = _Claims(records)
     length, standing = metrics.seconds, metrics.survived
     pushes = [f"push{p:g}" for p in cfg.pushes]
-    if x.scores_compare:
-        scores = x.scores.set_index("model")
-        by_model = {n: pooled(records, n, "val") for n in ("HMG", "MoCapAct-Large")}
-        aligned = metrics.aligned_displacement(by_model)
-        p_ade = metrics.permutation_p(aligned["HMG"][:, 0], aligned["MoCapAct-Large"][:, 0])
-        p_fde = metrics.permutation_p(aligned["HMG"][:, 1], aligned["MoCapAct-Large"][:, 1])
-        better = {k: scores.loc["HMG", k] <= scores.loc["MoCapAct-Large", k] for k in ("FID", "ADE", "FDE")}
-        claims.add(
-            "HMG's FID, ADE and FDE are at least as good as MoCapAct-Large's",
-            "paper's, validation",
-            "FID {:.3g} {} vs {:.3g} {}; ADE {:.3g} vs {:.3g}; FDE {:.3g} vs {:.3g}".format(
-                scores.loc["HMG", "FID"],
-                scores.loc["HMG", "FID 95% CI"],
-                scores.loc["MoCapAct-Large", "FID"],
-                scores.loc["MoCapAct-Large", "FID 95% CI"],
-                *(scores.loc[m, k] for k in ("ADE", "FDE") for m in ("HMG", "MoCapAct-Large")),
-            ),
-            f"ADE {p_ade:.2g}, FDE {p_fde:.2g}",
-            None
-            if np.isnan(scores.loc["HMG", "FID"])
-            else all(better[k] or p >= 0.05 for k, p in (("ADE", p_ade), ("FDE", p_fde))) and better["FID"],
-        )
-        div, div_pm = scores.loc["HMG", "DIV"], scores.loc["HMG", "DIV ± (95%)"]
-        rdiv, rdiv_pm = scores.loc["Real", "DIV"], scores.loc["Real", "DIV ± (95%)"]
-        claims.add(
-            "HMG's DIV deviates from Real's (paper: 8.22 vs 7.53)",
-            "paper's, validation",
-            f"HMG {div:.3g} ± {div_pm:.2g} vs Real {rdiv:.3g} ± {rdiv_pm:.2g}",
-            "–",
-            abs(div - rdiv) > div_pm + rdiv_pm if np.isfinite(div) and np.isfinite(rdiv) else None,
-        )
-    for protocol, condition, value, unit in [
-        ("paper's, validation", "val", length, "s"),
-        ("paper's, training", "train", length, "s"),
-        *(
-            [(f"stress: pushes of {', '.join(f'{p:g}' for p in cfg.pushes)} N·s", pushes, standing, "standing")]
-            if cfg.pushes
-            else []
-        ),
-        *(
-            [(f"stress: {cfg.long_seconds:g} s, σ = {cfg.long_noise:g}", "long", length, "s")]
-            if cfg.long_seconds
-            else []
-        ),
+    for protocol, split, condition, value, unit in [
+        ("paper", "val", "val", length, "s"),
+        ("paper", "train", "train", length, "s"),
+        *([("push", "all", pushes, standing, "standing")] if cfg.pushes else []),
+        *([("noise", "val", "long", length, "s")] if cfg.long_seconds else []),
     ]:
-        claims.compare(
-            "HMG is more data-efficient than training from scratch (HMG outlasts MoCapAct-Small)",
-            protocol,
-            "HMG",
-            "MoCapAct-Small",
-            condition,
-            value,
-            unit,
-        )
-        claims.compare(
-            "HMG controls about as long as MoCapAct-Large (not significantly shorter)",
-            protocol,
-            "HMG",
-            "MoCapAct-Large",
-            condition,
-            value,
-            unit,
-            kind="as good",
-        )
-        claims.compare(
-            "MoCapAct-Large outlasts MoCapAct-Small (the data-size premise)",
-            protocol,
-            "MoCapAct-Large",
-            "MoCapAct-Small",
-            condition,
-            value,
-            unit,
-        )
+        at = (protocol, split, condition, value, unit)
+        claims.compare("premise", *at[:2], "MoCapAct-Large", "MoCapAct-Small", *at[2:])
+        claims.compare("data_efficiency", *at[:2], "HMG", "MoCapAct-Small", *at[2:])
+        claims.compare("as_long_as_large", *at[:2], "HMG", "MoCapAct-Large", *at[2:], kind="as good")
+        if protocol == "noise":
+            claims.compare("small_robust_to_noise", *at[:2], "MoCapAct-Small", "MoCapAct-Large", *at[2:])
     ablation = ("HMG-quarter", "HMG-half", "MoCapAct-Small", "MoCapAct-Large")
     if set(ablation) <= set(present):
         mean = {n: metrics.seconds(pooled(records, n, "val")).mean() for n in ablation}
@@ -396,51 +497,78 @@ def _claims(x: _Inputs) -> _Claims:
         }
         lo, hi = mean["MoCapAct-Small"], mean["MoCapAct-Large"]
         claims.add(
-            "HMG on ¼ and ½ of Small lies between MoCapAct-Small and MoCapAct-Large",
-            "paper's, validation",
-            f"¼ {mean['HMG-quarter']:.2f} s, ½ {mean['HMG-half']:.2f} s; Small {lo:.2f} s, Large {hi:.2f} s",
-            f"vs Small: ¼ {p_small['HMG-quarter']:.2g}, ½ {p_small['HMG-half']:.2g}",
+            "fractions_between",
+            "paper",
+            "val",
+            f"¼ {mean['HMG-quarter']:.2f} s (p = {p_small['HMG-quarter']:.2g} vs Small), ½ {mean['HMG-half']:.2f} s "
+            f"(p = {p_small['HMG-half']:.2g}); Small {lo:.2f} s, Large {hi:.2f} s",
+            mean["HMG-quarter"],
+            mean["HMG-half"],
+            max(p_small.values()),
             all(lo < mean[n] <= hi for n in ("HMG-quarter", "HMG-half")),
         )
     if "MoCapAct-Small" in present:
         beyond = np.mean(metrics.seconds(pooled(records, "MoCapAct-Small", "val")) > 5.0)
         claims.add(
-            "MoCapAct-Small cannot generate beyond about 5 s",
-            "paper's, validation",
+            "small_fails_beyond_5s",
+            "paper",
+            "val",
             f"{beyond:.0%} of its episodes last longer than 5 s (cap {cap:g} s)",
-            "–",
+            beyond,
+            0.5,
+            np.nan,
             beyond < 0.5 if cap > 5.0 else None,
+        )
+    if x.scores_compare:
+        scores = x.scores.set_index("model")
+        by_model = {n: pooled(records, n, "val") for n in ("HMG", "MoCapAct-Large")}
+        aligned = metrics.aligned_displacement(by_model)
+        p_ade = metrics.permutation_p(aligned["HMG"][:, 0], aligned["MoCapAct-Large"][:, 0])
+        p_fde = metrics.permutation_p(aligned["HMG"][:, 1], aligned["MoCapAct-Large"][:, 1])
+        better = {k: scores.loc["HMG", k] <= scores.loc["MoCapAct-Large", k] for k in ("FID", "ADE", "FDE")}
+        claims.add(
+            "scores_at_least_large",
+            "scores",
+            "val",
+            "FID {:.3g} {} vs {:.3g} {}; ADE {:.3g} vs {:.3g} (p = {:.2g}); FDE {:.3g} vs {:.3g} (p = {:.2g})".format(
+                scores.loc["HMG", "FID"],
+                scores.loc["HMG", "FID 95% CI"],
+                scores.loc["MoCapAct-Large", "FID"],
+                scores.loc["MoCapAct-Large", "FID 95% CI"],
+                scores.loc["HMG", "ADE"],
+                scores.loc["MoCapAct-Large", "ADE"],
+                p_ade,
+                scores.loc["HMG", "FDE"],
+                scores.loc["MoCapAct-Large", "FDE"],
+                p_fde,
+            ),
+            scores.loc["HMG", "FID"],
+            scores.loc["MoCapAct-Large", "FID"],
+            max(p_ade, p_fde),
+            None
+            if np.isnan(scores.loc["HMG", "FID"])
+            else all(better[k] or p >= 0.05 for k, p in (("ADE", p_ade), ("FDE", p_fde))) and better["FID"],
+        )
+        div, div_pm = scores.loc["HMG", "DIV"], scores.loc["HMG", "DIV ± (95%)"]
+        rdiv, rdiv_pm = scores.loc["Real", "DIV"], scores.loc["Real", "DIV ± (95%)"]
+        claims.add(
+            "div_vs_real",
+            "scores",
+            "val",
+            f"HMG {div:.3g} ± {div_pm:.2g} vs Real {rdiv:.3g} ± {rdiv_pm:.2g}",
+            div,
+            rdiv,
+            np.nan,
+            abs(div - rdiv) > div_pm + rdiv_pm if np.isfinite(div) and np.isfinite(rdiv) else None,
         )
     steps = round(cfg.continuation_seconds / CONTROL_TIMESTEP)
     error = lambda recs: metrics.continuation_error(recs, steps, {})[:, 0]  # noqa: E731
-    claims.compare(
-        "The GPT's context matters: it continues the prompted behaviour better than the memoryless baseline",
-        f"continuation, first {cfg.continuation_seconds:g} s, validation",
-        "MoCapAct-Large",
-        "Memoryless-Large",
-        "val",
-        error,
-        "rad",
-        a_better="lower",
-    )
+    rad = ("continuation", "val", "val", error, "rad")
+    claims.compare("context_matters", *rad[:2], "MoCapAct-Large", "Memoryless-Large", *rad[2:], a_better="lower")
     if cfg.pushes:
         claims.compare(
-            "The GPT's context makes it more robust than the memoryless baseline",
-            "stress: pushes",
-            "MoCapAct-Large",
-            "Memoryless-Large",
-            pushes,
-            standing,
-            "standing",
+            "context_robust", "push", "all", "MoCapAct-Large", "Memoryless-Large", pushes, standing, "standing"
         )
-    claims.compare(
-        "Pretraining helps the continuation (HMG closer to the reference than MoCapAct-Small)",
-        f"continuation, first {cfg.continuation_seconds:g} s, validation",
-        "HMG",
-        "MoCapAct-Small",
-        "val",
-        error,
-        "rad",
-        a_better="lower",
-    )
+    claims.compare("pretraining_continuation", *rad[:2], "HMG", "MoCapAct-Small", *rad[2:], a_better="lower")
+    claims.gate()
     return claims

@@ -13,9 +13,19 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+import torch
 from tqdm.auto import tqdm
 
-from hmg.config import LOCOMOTION_FAMILIES, Params, RolloutConfig, StudyConfig, TrainConfig, load_params, run_name
+from hmg.config import (
+    LOCOMOTION_FAMILIES,
+    Params,
+    RolloutConfig,
+    StudyConfig,
+    TrainConfig,
+    budget_steps,
+    load_params,
+    run_name,
+)
 from hmg.evaluate import metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
@@ -23,6 +33,7 @@ from hmg.evaluate.rollout import evaluate
 from hmg.io import save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.learn.train import train
+from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_frames, describe, read_split, summary
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES
 from hmg.paths import RunPaths
@@ -75,10 +86,45 @@ class Study:
     def figures(self) -> Path:
         return self.paths.figures
 
+    @property
+    def models(self) -> dict[str, ModelSpec]:
+        """The named models (MODELS), then the scaling curve's other sizes (`Scratch-<r>`, `HMG-<r>`: r
+        rollouts per snippet)."""
+        out = dict(MODELS)
+        for regime, sizes in (("scratch", self.config.scaling_rollouts), ("finetune", self.config.finetune_rollouts)):
+            for r in sizes:
+                spec = self.sized(regime, r)
+                if spec not in out.values():
+                    out[f"{'Scratch' if regime == 'scratch' else 'HMG'}-{r}"] = spec
+        return out
+
+    def sized(self, regime: str, rollouts: int) -> ModelSpec:
+        """The model trained on the first `rollouts` rollouts per snippet (start and random-start ones in
+        proportion): a share of Small where Small holds that many, else of Large (Small is nested in Large)."""
+        small, large = (2 * r for r in (self.params.data.small_rollouts, self.params.data.large_rollouts))
+        if not 0 < rollouts <= large:
+            raise ValueError(f"study: {rollouts} rollouts per snippet, expected 1 to Large's {large}")
+        return (
+            ModelSpec(regime, "small", rollouts / small)
+            if rollouts <= small
+            else ModelSpec(regime, "large", rollouts / large)
+        )
+
+    def rollouts_of(self, spec: ModelSpec) -> int:
+        """Rollouts per snippet of a model's training set."""
+        d = self.params.data
+        return round(spec.fraction * 2 * (d.small_rollouts if spec.data == "small" else d.large_rollouts))
+
+    def scaling_names(self, regime: str) -> list[str]:
+        """The scaling curve's models of a regime, smallest set first."""
+        sizes = self.config.scaling_rollouts if regime == "scratch" else self.config.finetune_rollouts
+        by_spec = {spec: name for name, spec in self.models.items()}
+        return [by_spec[self.sized(regime, r)] for r in sorted(sizes)]
+
     def seeds_of(self, name: str, seeds=None) -> tuple[int, ...]:
         """The training seeds of a model: the main ones (or `seeds`), or the ablations'."""
-        if name not in MODELS:
-            raise ValueError(f"model {name!r}: expected one of {', '.join(MODELS)}")
+        if name not in self.models:
+            raise ValueError(f"model {name!r}: expected one of {', '.join(self.models)}")
         if seeds is not None and not (
             isinstance(seeds, (list, tuple))
             and seeds
@@ -204,13 +250,13 @@ def train_models(study: Study, names, seeds=None, progress: bool = True) -> list
     """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (the pretraining
     run first where a fine-tuned model needs it). Finished runs are only read."""
     jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
-    if any(MODELS[n].regime == "finetune" for n, _ in jobs):
+    if any(study.models[n].regime == "finetune" for n, _ in jobs):
         train_model(study, PRETRAIN, 0, progress)
     parallel = study.config.jobs
     run_bars = progress and parallel <= 1  # parallel runs: one bar over the runs instead
     results = in_parallel(
         train_model,
-        [(study, MODELS[n], s, run_bars) for n, s in jobs],
+        [(study, study.models[n], s, run_bars) for n, s in jobs],
         parallel,
         f"training runs ({parallel} at a time)",
         progress,
@@ -231,7 +277,7 @@ def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: boo
 def models_table(study: Study, names, seeds=None) -> pd.DataFrame:
     """The "Models used for evaluation" table, from the runs' own configurations and records."""
     rows = []
-    for name, spec in [("pretrain", PRETRAIN), *((n, MODELS[n]) for n in names)]:
+    for name, spec in [("pretrain", PRETRAIN), *((n, study.models[n]) for n in names)]:
         for seed in (0,) if name == "pretrain" else study.seeds_of(name, seeds):
             d = study.run_dir(spec, seed)
             config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
@@ -245,20 +291,29 @@ def models_table(study: Study, names, seeds=None) -> pd.DataFrame:
                     "context": config["model"]["block_size"],
                     "lr": train_config["lr"],
                     "dropout": config["model"]["dropout"],
+                    "rollouts per snippet": study.rollouts_of(spec),
                     "training windows": config["train_windows"],
                     "parameters": record["parameters"],
                     "steps": record["steps"],
+                    "epochs": record["steps"] * train_config["batch_size"] / config["train_windows"],
                     "best val MSE": record["best_val_mse"],
                     "training time (min)": record["wall_s"] / 60,
                 }
             )
     table = pd.DataFrame(rows)
+    budget = study.params.budget
+    rule = (
+        f"The budget rule: pretraining and every from-scratch run take N = {budget} optimiser steps, fine-tuning "
+        f"N/5 = {budget_steps(budget, 'finetune')}; epochs are passes over each run's own training windows. "
+        if budget is not None
+        else ""
+    )
     save_table(
         table,
         study.figures,
         "models",
-        f"Models used for evaluation, scale `{study.scale}` (the paper: 57 M parameters, "
-        "52 h of pretraining and 12 h of fine-tuning on GPUs).",
+        f"Models used for evaluation, scale `{study.scale}`. {rule}The paper: 57 M parameters, N = 2 M steps of "
+        "batch 256 (52 h of pretraining) and 400 K of fine-tuning (12 h) on GPUs.",
     )
     return table
 
@@ -273,7 +328,7 @@ def pretraining_curve(study: Study):
 def learning_curves_figure(study: Study, names, seed: int = 0):
     runs_by_label = {
         "pretrain (Large observations)": study.run_dir(PRETRAIN, 0),
-        **{n: study.run_dir(MODELS[n], seed) for n in names},
+        **{n: study.run_dir(study.models[n], seed) for n in names},
     }
     fig = plots.learning_curves(runs_by_label)
     save_figure(fig, study.figures, "learning_curves")
@@ -286,7 +341,7 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
     Saved records are reused while their protocol and the model's training record are unchanged."""
     paths = study.paths
     jobs = [("expert", 0, None)] + [
-        (n, s, study.run_dir(MODELS[n], s)) for n in names for s in study.seeds_of(n, seeds)
+        (n, s, study.run_dir(study.models[n], s)) for n in names for s in study.seeds_of(n, seeds)
     ]
     out = {}
     for name, seed, model in jobs:
@@ -379,7 +434,9 @@ def dataset_size_figure(study: Study, records: dict):
         return mean, (lo, hi)
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    xs, names = [0.25, 0.5, 1.0], ["HMG-quarter", "HMG-half", "HMG"]
+    names = [n for n in study.scaling_names("finetune") if per_seed(records, n, "val")]
+    small = study.rollouts_of(MODELS["MoCapAct-Small"])
+    xs = [study.rollouts_of(study.models[n]) / small for n in names]
     means = [stats(n) for n in names]
     ax.errorbar(
         xs,
@@ -605,3 +662,54 @@ def qualitative_figure(study: Study, records: dict, family: str, names, n_frames
     fig.subplots_adjust(wspace=0.03, hspace=0.25)
     save_figure(fig, study.figures, f"qualitative_{family}")
     return fig
+
+
+# -- 05 why the stress protocol ranks the models as it does ----------------------------------------------------
+def feedback_gains(study: Study, names, seeds=None, windows: int = 256) -> pd.DataFrame:
+    """How strongly each policy's action answers its current observation: the Frobenius norm of
+    ∂a_t/∂o_t at the last position of validation windows (the same windows for every model), o in units of
+    each dimension's normalisation std, over all of it and per observable group; mean and 95 % interval over
+    windows, seeds pooled (`feedback_gains.*`). A policy of higher gain amplifies execution noise more."""
+    data_dir = study.paths.dataset("large")
+    val = WindowDataset(build_cache(data_dir, study.paths.cache, read_split(data_dir, "val"), 1.0, progress=False))
+    idx = np.random.default_rng(0).choice(len(val), min(windows, len(val)), replace=False)
+    obs = torch.from_numpy(val.batch(np.sort(idx))[0])
+    offsets = np.cumsum([0, *(d for _, d in GPT_OBSERVABLES)])
+    groups = {"joints_pos": None, "joints_vel": None}
+    for (name, _), start, end in zip(GPT_OBSERVABLES, offsets, offsets[1:]):
+        if name in groups:
+            groups[name] = slice(start, end)
+    rows = []
+    for name in names:
+        per_window = []
+        for seed in study.seeds_of(name, seeds):
+            model = model_from_checkpoint(study.run_dir(study.models[name], seed)).eval()
+            x = obs.clone().requires_grad_(True)
+            actions = model.forward_last(x[:, -model.config.block_size :])
+            jacobian = torch.stack(
+                [torch.autograd.grad(actions[:, i].sum(), x, retain_graph=True)[0][:, -1] for i in range(ACT_DIM)], 1
+            )  # (windows, actions, observation dims): each window's action depends on its own observations only
+            jacobian = jacobian * torch.sqrt(model.obs_var + 1e-8)
+            per_window.append(
+                np.stack(
+                    [jacobian.flatten(1).norm(dim=1).numpy()]
+                    + [jacobian[:, :, s].flatten(1).norm(dim=1).numpy() for s in groups.values()],
+                    1,
+                )
+            )
+        values = np.concatenate(per_window)
+        row = {"model": name, "seeds": len(per_window), "windows": len(values)}
+        for j, part in enumerate(["all", *groups]):
+            lo, hi = metrics.bootstrap_ci(values[:, j])
+            row[f"gain ({part})"], row[f"{part} 95% CI"] = float(values[:, j].mean()), f"[{lo:.3g}, {hi:.3g}]"
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    save_table(
+        table,
+        study.figures,
+        "feedback_gains",
+        f"Feedback gains, scale `{study.scale}`: ‖∂a_t/∂o_t‖ (Frobenius; o per normalisation std) at the last step of "
+        f"{len(obs)} validation windows, over the whole observation and over the joint angles and velocities, "
+        "seeds pooled, 95 % interval over windows.",
+    )
+    return table
