@@ -43,13 +43,13 @@ study:
   seeds: [0, 1, 2]
   ablation_seeds: [0]
   jobs: 2
-  train_prompts: 1          # 64 training behaviours x 1 prompt x 3 seeds = 192 episodes per model
-  val_prompts: 4            # 16 validation behaviours x 4 prompts x 3 seeds = 192 episodes per model
+  train_prompts: 1          # 30 training behaviours x 1 prompt x 3 seeds = 90 episodes per model
+  val_prompts: 4            # 12 validation behaviours x 4 prompts x 3 seeds = 144 episodes per model
   pushes: [10, 20, 30]      # N·s on the pelvis (70 kg: 0.14-0.43 m/s); the expert stands 77 % at 20
   push_seconds: 3.0
   long_seconds: 60.0
   long_noise: 0.2           # with 0.1 every learned policy stood 60 s (the expert 17 %)
-  stress_prompts: 1         # 80 behaviours x 3 seeds = 240 episodes per model and condition
+  stress_prompts: 1         # 42 behaviours x 3 seeds = 126 episodes per model and push
   continuation_seconds: 3.0
   # The data-scaling curve, rollouts per snippet (Small 4, Large 40): 20x in transitions from scratch,
   # and HMG fine-tuned on 1/4, 1/2 and all of Small.

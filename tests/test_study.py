@@ -9,6 +9,7 @@ from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.paths import RunPaths
 from hmg.study import ModelSpec, Study
 from hmg.study.calibrate import last_third_gain
+from hmg.study.report import Claims
 from hmg.study.scaling import crossing
 
 
@@ -79,3 +80,31 @@ def test_seeds_per_model():
             s.seeds_of("HMG", bad)
     with pytest.raises(ValueError, match="model 'HMGG': expected one of HMG, MoCapAct-Large"):
         s.seeds_of("HMGG")
+
+
+def test_a_data_efficiency_verdict_is_untestable_where_the_premise_does_not_hold():
+    claims = Claims({})
+    for claim, split, supported in (
+        ("premise", "val", True),
+        ("premise", "train", False),
+        ("data_efficiency", "val", True),
+        ("data_efficiency", "train", True),
+        ("as_long_as_large", "train", True),
+    ):
+        claims.add(claim, "paper", split, "evidence", 1.0, 0.5, 0.01, supported)
+    claims.add("fractions_between", "push", "all", "evidence", 1.0, 0.5, 0.01, False)
+    claims.gate()
+    verdicts = {(r["claim"], r["split"]): r["verdict"] for r in claims.rows}
+    assert verdicts[("data_efficiency", "val")] == "supported"
+    assert verdicts[("data_efficiency", "train")] == "untestable"  # its premise is not supported on train
+    assert verdicts[("as_long_as_large", "train")] == "supported"  # not a data-efficiency claim
+    assert verdicts[("fractions_between", "all")] == "untestable"  # no premise measured there
+    assert "untestable: the premise is not supported here (supported otherwise)" in claims.rows[3]["evidence"]
+    assert list(claims.table()["claim"]) == [
+        "premise",
+        "premise",
+        "data_efficiency",
+        "data_efficiency",
+        "as_long_as_large",
+        "fractions_between",
+    ]

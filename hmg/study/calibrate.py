@@ -159,10 +159,9 @@ def budget_table(study: Study) -> pd.DataFrame:
     section, paths, params = study.params.calibration, study.paths, study.params
     full, short = study_runs(study)
     jobs = max(1, study.config.jobs)
-    rows, logs = [], {}
+    rows, logs, paces = [], {}, []
     for n in sorted(section.budgets):
         row = {"N": n, "fine-tuning N/5": budget_steps(n, "finetune")}
-        pace = []
         for data in SETS:
             run = paths.calibration / point_name(budget_point(data, n))
             log, record = read_jsonl(run / "log.jsonl"), json.loads((run / "record.json").read_text())
@@ -172,13 +171,14 @@ def budget_table(study: Study) -> pd.DataFrame:
             row[f"{data}: at step"] = record["best_step"]
             row[f"{data}: epochs"] = n * config["train"]["batch_size"] / config["train_windows"]
             row[f"{data}: last-third gain"] = last_third_gain(log, n)
-            pace.append(record["wall_s"] / n)
+            paces.append(record["wall_s"] / n)
         row["small stopped"] = row["small: last-third gain"] <= section.tolerance
         row["large improves"] = row["large: last-third gain"] > section.tolerance
-        row["study training (min, est.)"] = float(np.mean(pace)) * (full * n + short * n / 5) / jobs / 60
-        row["fits the time budget"] = not section.minutes or row["study training (min, est.)"] <= section.minutes
         rows.append(row)
     table = pd.DataFrame(rows)
+    pace = min(paces)  # s per step: the least slowed run (another job on the machine only slows a run)
+    table["study training (min, est.)"] = pace * (full * table["N"] + short * table["fine-tuning N/5"]) / jobs / 60
+    table["fits the time budget"] = not section.minutes or table["study training (min, est.)"] <= section.minutes
     fits = table[table["fits the time budget"]]
     meets = fits[fits["small stopped"] & fits["large improves"]]
     chosen = meets["N"].min() if len(meets) else (fits["N"].max() if len(fits) else table["N"].min())
@@ -197,8 +197,9 @@ def budget_table(study: Study) -> pd.DataFrame:
         f"The budget N, scale `{study.scale}` (`make calibrate`): MoCapAct-Small and MoCapAct-Large from scratch for N "
         f"steps each (one seed). The paper's regime: Small's validation MSE has stopped improving over the last third "
         f"of its run (gain <= {section.tolerance:.0%}) while Large's still improves; the study trains {full} runs of "
-        f"N steps and {short} of N/5 ({jobs} at a time), estimated from these runs' pace against a time budget of "
-        f"{section.minutes:g} min. {verdict} params/{study.scale}.yaml has train.budget = {params.budget}.",
+        f"N steps and {short} of N/5 ({jobs} at a time), estimated at these runs' best pace ({pace:.3f} s per step) "
+        f"against a time budget of {section.minutes:g} min. {verdict} "
+        f"params/{study.scale}.yaml has train.budget = {params.budget}.",
     )
     save_figure(_budget_figure(logs, sorted(section.budgets), chosen), paths.figures, "calibration_budget")
     return table

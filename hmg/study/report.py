@@ -53,7 +53,7 @@ PROTOCOLS = {
 }
 
 
-class _Claims:
+class Claims:
     """The verdict table: one row per (claim, protocol, split) with the evidence and a permutation p-value."""
 
     def __init__(self, records: dict):
@@ -468,10 +468,10 @@ def _prediction_scores(x: _Inputs) -> list[str]:
     return lines
 
 
-def _claims(x: _Inputs) -> _Claims:
+def _claims(x: _Inputs) -> Claims:
     """The verdicts: each protocol's comparisons, the scores' claims, then the gate on the premise."""
     records, cfg, cap, present = x.records, x.study.config, x.study.params.cap_seconds, x.present
-    claims = _Claims(records)
+    claims = Claims(records)
     length, standing = metrics.seconds, metrics.survived
     pushes = [f"push{p:g}" for p in cfg.pushes]
     for protocol, split, condition, value, unit in [
