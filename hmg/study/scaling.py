@@ -11,6 +11,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.ticker import NullFormatter
 
 from hmg.evaluate import metrics
 from hmg.io import save_figure, save_table
@@ -112,11 +113,12 @@ def scaling_figure(study: Study, table: pd.DataFrame):
                     r.model, (r.transitions, r.mean_length_s), fontsize=6, xytext=(3, 3), textcoords="offset points"
                 )
         ax.set(xscale="log", xlabel="training transitions", title=PROTOCOLS[protocol][2])
+        ax.xaxis.set_minor_formatter(NullFormatter())  # label the decades only
         ax.grid(alpha=0.3, which="both")
     axes[0, 0].set_ylabel("mean episode length (s)")
-    axes[0, 0].legend(fontsize=7)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7)
     fig.suptitle(f"Data scaling, scale `{study.scale}` (95 % CI over seeds and episodes)", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     return fig
 
 
