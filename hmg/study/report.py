@@ -1,4 +1,4 @@
-"""REPORT.md: each of the paper's tables beside ours, and one verdict per claim and protocol with
+"""REPORT.md: each of the paper's tables beside ours, and one verdict per claim, protocol and split with
 intervals (seeds, then episodes) and a permutation p-value."""
 
 from __future__ import annotations
