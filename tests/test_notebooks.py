@@ -97,6 +97,8 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
         12
     }
     assert (models.epochs > 0).all()
+    sizes = pd.read_csv(figures / "models_scaling.csv")
+    assert set(sizes.model) == {"pretrain", "Scratch-1", "MoCapAct-Small", "MoCapAct-Large", "HMG-half", "HMG"}
     scaling = pd.read_csv(figures / "scaling.csv")
     assert list(scaling.columns[:1]) == ["regime"] and {
         "rollouts_per_snippet",

@@ -274,8 +274,8 @@ def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: boo
         return [f.result() for f in tqdm(futures, desc=desc, disable=not progress)]
 
 
-def models_table(study: Study, names, seeds=None) -> pd.DataFrame:
-    """The "Models used for evaluation" table, from the runs' own configurations and records."""
+def models_table(study: Study, names, seeds=None, table_name: str = "models") -> pd.DataFrame:
+    """The "Models used for evaluation" table (`<table_name>.*`), from the runs' own configurations and records."""
     rows = []
     for name, spec in [("pretrain", PRETRAIN), *((n, study.models[n]) for n in names)]:
         for seed in (0,) if name == "pretrain" else study.seeds_of(name, seeds):
@@ -311,7 +311,7 @@ def models_table(study: Study, names, seeds=None) -> pd.DataFrame:
     save_table(
         table,
         study.figures,
-        "models",
+        table_name,
         f"Models used for evaluation, scale `{study.scale}`. {rule}The paper: 57 M parameters, N = 2 M steps of "
         "batch 256 (52 h of pretraining) and 400 K of fine-tuning (12 h) on GPUs.",
     )
