@@ -211,12 +211,15 @@ def seed_bootstrap_ci(per_seed, statistic=np.mean, n_resamples: int = 2000, leve
     if not groups:
         return float("nan"), float("nan")
     rng = np.random.default_rng(seed)
-    stats = []
-    for _ in range(n_resamples):
-        picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
-        stats.append(statistic(np.concatenate([g[rng.integers(0, len(g), len(g))] for g in picked])))
+    stats = [statistic(seed_resample(groups, rng)) for _ in range(n_resamples)]
     alpha = (1 - level) / 2
     return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def seed_resample(groups: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
+    """One two-level resample: training seeds with replacement, then values within each picked seed."""
+    picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
+    return np.concatenate([g[rng.integers(0, len(g), len(g))] for g in picked])
 
 
 def permutation_p(a, b, n: int = 10_000, seed: int = 0) -> float:

@@ -13,7 +13,7 @@ from hmg.config import LOCOMOTION_FAMILIES, budget_steps
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
-from hmg.study.steps import MODELS, Study, interval, per_seed, pooled, stress_tables
+from hmg.study.steps import MODELS, Study, interval, per_seed, pooled, seed_groups, stress_tables
 
 # The paper's numbers (hmg-paper.tex): durability on its 63 validation clips, and its Table of scores.
 PAPER_DURABILITY = {"HMG": ("9 of 63", 8.630), "MoCapAct-Large": ("5 of 63", 8.082)}
@@ -59,15 +59,6 @@ class Claims:
     def __init__(self, records: dict):
         self.records, self.rows = records, []
 
-    def groups(self, name: str, conditions, value) -> list[np.ndarray]:
-        """Per training seed, the values of its episodes under one condition or several pooled."""
-        conditions = [conditions] if isinstance(conditions, str) else conditions
-        by_condition = [per_seed(self.records, name, c) for c in conditions]
-        return [
-            np.concatenate([np.asarray(value(recs), dtype=np.float64) for recs in seed_records])
-            for seed_records in zip(*by_condition)
-        ]
-
     def compare(
         self,
         claim: str,
@@ -82,7 +73,7 @@ class Claims:
         kind: str = "better",
     ) -> None:
         """kind: `better` (A beats B: A better and p < 0.05) or `as good` (A not significantly worse)."""
-        ga, gb = self.groups(a, condition, value), self.groups(b, condition, value)
+        ga, gb = (seed_groups(self.records, n, condition, value) for n in (a, b))
         if not ga or not gb:
             return
         va, vb = np.concatenate(ga), np.concatenate(gb)
@@ -481,12 +472,14 @@ def _claims(x: _Inputs) -> Claims:
         *([("push", "all", pushes, standing, "standing")] if cfg.pushes else []),
         *([("noise", "val", "long", length, "s")] if cfg.long_seconds else []),
     ]:
-        at = (protocol, split, condition, value, unit)
-        claims.compare("premise", *at[:2], "MoCapAct-Large", "MoCapAct-Small", *at[2:])
-        claims.compare("data_efficiency", *at[:2], "HMG", "MoCapAct-Small", *at[2:])
-        claims.compare("as_long_as_large", *at[:2], "HMG", "MoCapAct-Large", *at[2:], kind="as good")
-        if protocol == "noise":
-            claims.compare("small_robust_to_noise", *at[:2], "MoCapAct-Small", "MoCapAct-Large", *at[2:])
+        pairs = [
+            ("premise", "MoCapAct-Large", "MoCapAct-Small", "better"),
+            ("data_efficiency", "HMG", "MoCapAct-Small", "better"),
+            ("as_long_as_large", "HMG", "MoCapAct-Large", "as good"),
+            *([("small_robust_to_noise", "MoCapAct-Small", "MoCapAct-Large", "better")] if protocol == "noise" else []),
+        ]
+        for claim, a, b, kind in pairs:
+            claims.compare(claim, protocol, split, a, b, condition, value, unit, kind=kind)
     ablation = ("HMG-quarter", "HMG-half", "MoCapAct-Small", "MoCapAct-Large")
     if set(ablation) <= set(present):
         mean = {n: metrics.seconds(pooled(records, n, "val")).mean() for n in ablation}
@@ -564,12 +557,14 @@ def _claims(x: _Inputs) -> Claims:
         )
     steps = round(cfg.continuation_seconds / CONTROL_TIMESTEP)
     error = lambda recs: metrics.continuation_error(recs, steps, {})[:, 0]  # noqa: E731
-    rad = ("continuation", "val", "val", error, "rad")
-    claims.compare("context_matters", *rad[:2], "MoCapAct-Large", "Memoryless-Large", *rad[2:], a_better="lower")
+    for claim, a, b in (
+        ("context_matters", "MoCapAct-Large", "Memoryless-Large"),
+        ("pretraining_continuation", "HMG", "MoCapAct-Small"),
+    ):
+        claims.compare(claim, "continuation", "val", a, b, "val", error, "rad", a_better="lower")
     if cfg.pushes:
         claims.compare(
             "context_robust", "push", "all", "MoCapAct-Large", "Memoryless-Large", pushes, standing, "standing"
         )
-    claims.compare("pretraining_continuation", *rad[:2], "HMG", "MoCapAct-Small", *rad[2:], a_better="lower")
     claims.gate()
     return claims

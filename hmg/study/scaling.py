@@ -16,19 +16,9 @@ from matplotlib.ticker import NullFormatter
 from hmg.evaluate import metrics
 from hmg.io import save_figure, save_table
 from hmg.mocapact.dataset import describe, read_split
-from hmg.study.steps import ModelSpec, Study, per_seed, stress_conditions
+from hmg.study.steps import ModelSpec, Study, interval, seed_groups
 
 REGIMES = ("scratch", "finetune")
-# A protocol of the curve: (its split, its conditions in the records, what it measures).
-PROTOCOLS = {
-    "paper": ("val", lambda study: ["val"], "the paper's protocol, validation behaviours"),
-    "push": (
-        "all",
-        lambda study: [c for c in stress_conditions(study) if c.startswith("push")],
-        "pushes, every behaviour",
-    ),
-    "noise": ("val", lambda study: ["long"] if study.config.long_seconds else [], "long horizon with execution noise"),
-}
 RESAMPLES = 2000
 
 
@@ -44,26 +34,27 @@ def scaling_names(study: Study) -> list[str]:
     return [n for regime in REGIMES for n in study.scaling_names(regime)]
 
 
-def _groups(records: dict, name: str, conditions: list[str]) -> list[np.ndarray]:
-    """Per training seed, the episode lengths (s) of all `conditions` pooled."""
-    by_condition = [per_seed(records, name, c) for c in conditions]
-    return [np.concatenate([metrics.seconds(r) for r in seed]) for seed in zip(*by_condition)]
+def protocols(study: Study) -> dict[str, tuple[str, list[str], str]]:
+    """The curve's protocols: id -> (split, the record conditions pooled, title)."""
+    cfg = study.config
+    out = {"paper": ("val", ["val"], "the paper's protocol, validation behaviours")}
+    if cfg.pushes:
+        out["push"] = ("all", [f"push{p:g}" for p in cfg.pushes], "pushes, every behaviour")
+    if cfg.long_seconds:
+        out["noise"] = ("val", ["long"], "long horizon with execution noise")
+    return out
 
 
 def scaling_table(study: Study, records: dict) -> pd.DataFrame:
     """`scaling.csv`: one row per regime, size and protocol, with 95 % intervals (seeds, then episodes)."""
     sizes = {n: (study.models[n], transitions(study, study.models[n])) for n in scaling_names(study)}
     rows = []
-    for protocol, (split, conditions, _) in PROTOCOLS.items():
-        conditions = conditions(study)
-        if not conditions:
-            continue
+    for protocol, (split, conditions, _) in protocols(study).items():
         for name, (spec, n) in sizes.items():
-            groups = _groups(records, name, conditions)
+            groups = seed_groups(records, name, conditions)
             if not groups:
                 continue
-            mean = float(np.concatenate(groups).mean())
-            low, high = metrics.seed_bootstrap_ci(groups)
+            mean, low, high = interval(groups)
             rows.append(
                 {
                     "regime": spec.regime,
@@ -93,9 +84,10 @@ def scaling_table(study: Study, records: dict) -> pd.DataFrame:
 
 
 def scaling_figure(study: Study, table: pd.DataFrame):
-    protocols = list(dict.fromkeys(table["protocol"]))
-    fig, axes = plt.subplots(1, len(protocols), figsize=(4.2 * len(protocols), 3.6), squeeze=False)
-    for ax, protocol in zip(axes[0], protocols):
+    titles = {protocol: title for protocol, (_, _, title) in protocols(study).items()}
+    shown = list(dict.fromkeys(table["protocol"]))
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.6), squeeze=False)
+    for ax, protocol in zip(axes[0], shown):
         for regime, style in (("scratch", "o-"), ("finetune", "s--")):
             rows = table[(table.protocol == protocol) & (table.regime == regime)].sort_values("transitions")
             if rows.empty:
@@ -112,7 +104,7 @@ def scaling_figure(study: Study, table: pd.DataFrame):
                 ax.annotate(
                     r.model, (r.transitions, r.mean_length_s), fontsize=6, xytext=(3, 3), textcoords="offset points"
                 )
-        ax.set(xscale="log", xlabel="training transitions", title=PROTOCOLS[protocol][2])
+        ax.set(xscale="log", xlabel="training transitions", title=titles[protocol])
         ax.xaxis.set_minor_formatter(NullFormatter())  # label the decades only
         ax.grid(alpha=0.3, which="both")
     axes[0, 0].set_ylabel("mean episode length (s)")
@@ -136,11 +128,6 @@ def crossing(log_n: np.ndarray, lengths: np.ndarray, target: float) -> tuple[flo
     return (log_n[-1], "=") if target == lengths[-1] else (log_n[-1], ">")
 
 
-def _resampled_mean(groups: list[np.ndarray], rng: np.random.Generator) -> float:
-    picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
-    return float(np.concatenate([g[rng.integers(0, len(g), len(g))] for g in picked]).mean())
-
-
 def data_worth(study: Study, records: dict) -> pd.DataFrame:
     """`data_worth.csv`: for each fine-tuned size, the from-scratch data of the same mean validation episode
     as a multiple of its fine-tuning set, with a 95 % bootstrap interval (seeds, then episodes, of every model
@@ -149,12 +136,12 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
     scratch = study.scaling_names("scratch")
     sizes = {n: transitions(study, study.models[n]) for n in scratch}
     log_n = np.log(np.array([sizes[n] for n in scratch], dtype=float))
-    scratch_groups = [_groups(records, n, ["val"]) for n in scratch]
+    scratch_groups = [seed_groups(records, n, "val") for n in scratch]
     small = study.rollouts_of(study.models["MoCapAct-Small"])
     rng = np.random.default_rng(0)
     rows = []
     for name in study.scaling_names("finetune"):
-        groups = _groups(records, name, ["val"])
+        groups = seed_groups(records, name, "val")
         if not groups or not all(scratch_groups):
             continue
         n_ft = transitions(study, study.models[name])
@@ -162,8 +149,8 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
         at, relation = crossing(log_n, lengths, float(np.concatenate(groups).mean()))
         draws = []
         for _ in range(RESAMPLES):
-            curve = np.array([_resampled_mean(g, rng) for g in scratch_groups])
-            draws.append(np.exp(crossing(log_n, curve, _resampled_mean(groups, rng))[0]) / n_ft)
+            curve = np.array([metrics.seed_resample(g, rng).mean() for g in scratch_groups])
+            draws.append(np.exp(crossing(log_n, curve, metrics.seed_resample(groups, rng).mean())[0]) / n_ft)
         low, high = np.percentile(draws, [2.5, 97.5])
         rows.append(
             {

@@ -420,6 +420,16 @@ def per_seed(records: dict, name: str, condition: str) -> list[list[dict]]:
     ]
 
 
+def seed_groups(records: dict, name: str, conditions, value=metrics.seconds) -> list[np.ndarray]:
+    """Per training seed, `value` of its episodes under one condition or several pooled."""
+    conditions = [conditions] if isinstance(conditions, str) else conditions
+    by_condition = [per_seed(records, name, c) for c in conditions]
+    return [
+        np.concatenate([np.asarray(value(recs), dtype=np.float64) for recs in seed_records])
+        for seed_records in zip(*by_condition)
+    ]
+
+
 def interval(groups) -> tuple[float, float, float]:
     """(mean over all values, 95 % interval resampling seeds then values) of per-seed value arrays."""
     values = np.concatenate(groups) if groups else np.array([])
@@ -675,10 +685,11 @@ def feedback_gains(study: Study, names, seeds=None, windows: int = 256) -> pd.Da
     idx = np.random.default_rng(0).choice(len(val), min(windows, len(val)), replace=False)
     obs = torch.from_numpy(val.batch(np.sort(idx))[0])
     offsets = np.cumsum([0, *(d for _, d in GPT_OBSERVABLES)])
-    groups = {"joints_pos": None, "joints_vel": None}
-    for (name, _), start, end in zip(GPT_OBSERVABLES, offsets, offsets[1:]):
-        if name in groups:
-            groups[name] = slice(start, end)
+    groups = {
+        name: slice(start, end)
+        for (name, _), start, end in zip(GPT_OBSERVABLES, offsets, offsets[1:])
+        if name in ("joints_pos", "joints_vel")
+    }
     rows = []
     for name in names:
         per_window = []
