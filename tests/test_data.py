@@ -28,7 +28,15 @@ from hmg.__main__ import main
 from hmg.bench.data import bench_reading
 from hmg.mocapact import h5 as h5layout
 from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats
-from hmg.mocapact.dataset import DataError, SnippetInfo, describe, inspect_directory, read_episode, read_split
+from hmg.mocapact.dataset import (
+    SHIPPED_SPLITS,
+    DataError,
+    SnippetInfo,
+    describe,
+    inspect_directory,
+    read_episode,
+    read_split,
+)
 from hmg.mocapact.h5 import write_dataset_metrics
 from hmg.mocapact.layout import CONTEXT
 
@@ -214,11 +222,29 @@ def test_splits(copy, tmp_path):
     with pytest.raises(DataError) as error:
         read_split(copy, "val", elsewhere)
     assert str(error.value) == (
-        f"{elsewhere / 'val_clips.txt'}: names clip 'CMU_143_40', but {copy / 'CMU_143_40'}.hdf5 does not exist"
+        f"{elsewhere / 'val_clips.txt'}: names 1 of its 2 clips without a file in {copy} (first 'CMU_143_40', "
+        f"expected {copy / 'CMU_143_40'}.hdf5); a directory with other clips needs its own clip_splits/"
     )
     (elsewhere / "val_clips.txt").write_text(f"{WAVE}\n{WAVE}\n")
     with pytest.raises(DataError, match="expected distinct clip ids"):
         read_split(copy, "val", elsewhere)
+
+
+def test_the_release_split_lists_are_shipped(tmp_path):
+    """A release directory without clip_splits/ reads the lists that come with MoCapAct's code: 773 and 63
+    distinct clips, disjoint, each list without a final newline (whose last line MoCapAct's shell loop drops)."""
+    release = tmp_path / "large"
+    release.mkdir()
+    lists = {split: (SHIPPED_SPLITS / f"{split}_clips.txt").read_text() for split in ("train", "val")}
+    names = {split: text.split("\n") for split, text in lists.items()}
+    for name in names["train"] + names["val"]:
+        (release / f"{name}.hdf5").touch()
+    train, val = read_split(release, "train"), read_split(release, "val")
+    assert (len(train), len(val)) == (773, 63) and not set(train) & set(val)
+    assert (train[-1], val[-1]) == ("CMU_143_42", "CMU_143_40") and not any(t.endswith("\n") for t in lists.values())
+    (release / "CMU_016_22.hdf5").unlink()
+    with pytest.raises(DataError, match=r"names 1 of its 773 clips without a file .* \(first 'CMU_016_22'"):
+        read_split(release, "train")
 
 
 # ------------------------------------------------------------------------------------- bad input

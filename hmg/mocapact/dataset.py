@@ -136,11 +136,17 @@ def read_episode(path: str | Path, snippet: str, episode: int) -> tuple[np.ndarr
         return h5.read_episode_arrays(f, path, snippet, episode, int(lengths[episode]), h5.read_gpt_columns(f, path))
 
 
-def read_split(data_dir: str | Path, split: str, splits_dir: str | Path | None = None) -> list[str]:
-    """Clip ids of `<split>_clips.txt`, from `<data_dir>/clip_splits/` if it has one, else `splits_dir`.
+SHIPPED_SPLITS = Path(__file__).parent / "splits"
+"""The released split lists (773 training and 63 validation clips, docs/mocapact-layout.md), for a
+release directory that has no `clip_splits/` of its own: they come with MoCapAct's code, not its data."""
+
+
+def read_split(data_dir: str | Path, split: str, splits_dir: str | Path | None = SHIPPED_SPLITS) -> list[str]:
+    """Clip ids of `<split>_clips.txt`, from `<data_dir>/clip_splits/` if it has one, else `splits_dir`
+    (by default the release's lists shipped with this package).
 
     One id per line; blank lines are skipped and the last line counts without a final newline (unlike
-    MoCapAct's shell loop). Every clip must have a file in `data_dir`.
+    MoCapAct's shell loop, which drops it: docs/mocapact-layout.md). Every clip must have a file in `data_dir`.
     """
     candidates = [Path(data_dir) / "clip_splits"] + ([Path(splits_dir)] if splits_dir is not None else [])
     found = [d / f"{split}_clips.txt" for d in candidates if (d / f"{split}_clips.txt").is_file()]
@@ -153,9 +159,13 @@ def read_split(data_dir: str | Path, split: str, splits_dir: str | Path | None =
             f"{split_file}: expected distinct clip ids, one per line, got {len(clips)} lines "
             f"with {len(set(clips))} distinct"
         )
-    for clip in clips:
-        if not (Path(data_dir) / f"{clip}.hdf5").is_file():
-            raise DataError(f"{split_file}: names clip '{clip}', but {Path(data_dir) / clip}.hdf5 does not exist")
+    missing = [clip for clip in clips if not (Path(data_dir) / f"{clip}.hdf5").is_file()]
+    if missing:
+        raise DataError(
+            f"{split_file}: names {len(missing)} of its {len(clips)} clips without a file in {data_dir} (first "
+            f"'{missing[0]}', expected {Path(data_dir) / missing[0]}.hdf5); a directory with other clips needs "
+            "its own clip_splits/"
+        )
     return clips
 
 
