@@ -1,7 +1,7 @@
 # hmg: every expensive step is a file target, so nothing reruns needlessly.
 #   make                 the environment, then the default study: every figure and table (make figures)
 #   make test            lint, format check and the test suite (it also executes every notebook at smoke scale)
-#   make figures SCALE=smoke|default|paper [SEEDS=0,1,2] [MOCAPACT=DIR]
+#   make figures SCALE=smoke|default|rehearsal|paper [SEEDS=0,1,2] [MOCAPACT=DIR]
 #   make help            all targets
 SCALE    ?= default
 PY       := .venv/bin/python
@@ -15,17 +15,18 @@ endif
 export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
-.PHONY: all help env test data locomotion pretrain models ablation durability metrics qualitative figures calibrate lab \
-        bench lock clean clean-data
+.PHONY: all help env test data standin locomotion pretrain models ablation durability metrics qualitative figures calibrate lab \
+        bench bench-stream gpu-check lock clean clean-data
 .DELETE_ON_ERROR:
 
 all: figures
 
 help:
-	@echo "make env | test | data | locomotion | pretrain | models | ablation | durability | metrics | qualitative |"
+	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | metrics | qualitative |"
 	@echo "     figures (all of the study) | calibrate (the recipe sweep) | lab (JupyterLab) | bench | lock |"
-	@echo "     clean | clean-data"
-	@echo "variables: SCALE=smoke|default|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
+	@echo "     bench-stream DIRS=\"DIR ...\" [WORKERS=\"1 2 4\"] [STREAM_TMP=DIR] (window-cache build GB/s and peak RSS) |"
+	@echo "     clean | clean-data | gpu-check (the paper-scale GPT on one GPU: make gpu-check [PY=python3] [GPU_ARGS=...])"
+	@echo "variables: SCALE=smoke|default|rehearsal|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
 
 env: $(ENV)
 $(ENV): environment.lock pyproject.toml
@@ -44,6 +45,21 @@ data: $(RUNS)/data/.done
 $(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(DATA_SRC)
 	$(PY) -m hmg data --scale $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
 	touch $@
+
+# A stand-in of the MoCapAct release: a scale's embedded rollouts in the release's layout, all 2868 columns
+# (runs/<scale>/standin/; the rehearsal reads the smoke scale's). Larger ones for the streaming
+# measurements: make standin STANDIN_ARGS="--copies 4 --repeat 10 --out DIR".
+STANDIN_FROM := $(if $(filter rehearsal,$(SCALE)),smoke,$(SCALE))
+STANDIN      := runs/$(STANDIN_FROM)/standin/.done
+standin: $(STANDIN)
+$(STANDIN): runs/$(STANDIN_FROM)/data/.done hmg/sim/standin.py
+	$(PY) -m hmg standin --scale $(STANDIN_FROM) $(STANDIN_ARGS)
+	touch $@
+ifeq ($(SCALE),rehearsal)
+runs/smoke/data/.done: $(ENV) params/smoke.yaml $(DATA_SRC)
+	$(MAKE) data SCALE=smoke
+$(RUNS)/data/.done: $(STANDIN)
+endif
 
 # The study, notebook by notebook (papermill, headless). Each executed notebook is a file target under
 # runs/<scale>/notebooks/; its steps reuse what earlier runs left (finished training runs, saved
@@ -95,6 +111,23 @@ lab: $(ENV)
 # training throughput, and batched motion completion with the scale's MoCapAct-Large model.
 bench: $(NB_DIR)/03_models.ipynb
 	$(PY) -m hmg bench --data $(RUNS)/data/large --policy $(RUNS)/models/scratch-large-s0
+
+# The window cache's build over whole directories of clip files (e.g. MoCapAct Small and Large): a fresh cache
+# of each in a child process, its input GB, wall s, GB/s and peak RSS, as a markdown table and a JSON line.
+# STREAM_TMP (default: the system temp dir) needs room for a tenth of the input; run it alone on an idle machine.
+bench-stream: $(ENV)
+	@test -n "$(DIRS)" || { echo 'usage: make bench-stream DIRS="DIR ..." [WORKERS="1 2 4"] [STREAM_TMP=DIR]'; exit 2; }
+	$(PY) -m hmg bench-stream $(DIRS) $(if $(WORKERS),--workers $(WORKERS)) $(if $(STREAM_TMP),--tmp $(STREAM_TMP))
+
+# The paper-scale GPT on one GPU, in one command of a few minutes (python -m hmg gpu-check --help): training
+# steps/s in fp32 and bf16, eager and compiled, batched control steps/s, peak GPU memory and the verdict on
+# the 107 steps/s goal, as a markdown table and $OUT/gpu-check.json (runs/gpu-check.json where OUT is unset).
+# It needs no .venv and builds nothing, so it runs on a bare GPU machine whose python3 has torch:
+# `make gpu-check PY=python3` there (or `python3 -m hmg gpu-check`); where .venv is missing it takes python3
+# anyway. Without MuJoCo and dm_control there, the control row says skipped. GPU_ARGS passes options on.
+gpu-check: PY = $(if $(wildcard .venv/bin/python),.venv/bin/python,python3)
+gpu-check:
+	$(PY) -m hmg gpu-check $(GPU_ARGS)
 
 # Regenerate environment.lock from requirements.in (pip-tools in a throw-away environment).
 lock:

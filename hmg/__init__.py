@@ -12,7 +12,8 @@ in this list (tests/test_layout.py checks it):
     learning           learn/            train REGIME, model             pretrain, models, ablation
     evaluation         evaluate/         evaluate                        durability, metrics
     the study          study/            calibrate                       figures (notebooks/), calibrate
-    benchmarks         bench/            bench                           bench
+    benchmarks         bench/            bench, bench-stream DIR...,     bench, bench-stream,
+                                         gpu-check                       gpu-check
 
 `sim` and `learn` are siblings: the embedded dataset is written in MoCapAct's format and training
 reads that format, so neither needs the other. docs/ explains what the code cites: the data layout,

@@ -67,7 +67,7 @@ def data(args) -> int:
     paths = RunPaths.for_scale(params.scale, args.runs)
     mocapact_dir = args.mocapact_dir or params.data.mocapact_dir
     if mocapact_dir:
-        collect.link_mocapact(mocapact_dir, paths)
+        collect.link_mocapact(mocapact_dir, paths, params.data)
         return 0
     if params.scale == "paper":
         raise ValueError(
@@ -76,6 +76,25 @@ def data(args) -> int:
         )
     rows = collect.collect(params.data, paths, progress=not args.quiet)
     expert_quality_table(rows, paths.figures, params)
+    return 0
+
+
+def standin(args) -> int:
+    from hmg.sim.standin import write_standin  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    if params.data.mocapact_dir:
+        raise ValueError(f"--scale {args.scale}: its data is linked MoCapAct data; a stand-in is made of embedded data")
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    if not (paths.data / ".done").is_file():
+        raise FileNotFoundError(
+            f"{paths.data}: no finished embedded collection, expected `make data SCALE={params.scale}`"
+        )
+    if args.workers < 1:
+        raise ValueError(f"--workers: {args.workers}, expected >= 1")
+    out = Path(args.out) if args.out else paths.root / "standin"
+    write_standin(paths.data, paths.clips, out, args.copies, args.repeat, args.workers, progress=not args.quiet)
+    print(out)
     return 0
 
 
@@ -158,10 +177,17 @@ def evaluate(args) -> int:
         checkpoint = resolve_checkpoint(args.model)  # a run's best.pt or last.pt is named by its run directory
         run = checkpoint.parent.name if checkpoint.name in ("best.pt", "last.pt") else checkpoint.stem
         training_seed = load_checkpoint(checkpoint)["train_config"]["seed"]
-    replays = rollout.plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None
-    recs = rollout.evaluate(
-        args.model, clip_frames(data_dir, names), paths.clips, cfg, progress=not args.quiet, episodes=replays
-    )
+    if params.data.mocapact_dir:  # MoCapAct data: its clip experts (data.experts_dir) or replays
+        data = params.data if args.prompt == "expert" else dataclasses.replace(params.data, experts_dir=None)
+        if args.prompt == "expert" and not data.experts_dir:
+            raise ValueError(
+                f"--prompt expert: {params.path} gives no data.experts_dir (MoCapAct's clip experts); "
+                "give it, or --prompt replay"
+            )
+        plan = rollout.plan_release(data_dir, names, cfg, data, whole=args.model is None)
+    else:
+        plan = {"episodes": rollout.plan_replays(data_dir, names, cfg) if args.prompt == "replay" else None}
+    recs = rollout.evaluate(args.model, clip_frames(data_dir, names), paths.clips, cfg, not args.quiet, **plan)
     out = Path(args.out) if args.out else records.record_path(paths.evaluation, run, protocol, cfg.seed)
     made_by = {"model": args.name or run, "run": run, "training_seed": training_seed}
     made_by |= {"protocol": protocol, "rollout_seed": cfg.seed, "split": args.split}
@@ -173,6 +199,7 @@ def evaluate(args) -> int:
                 "episodes": len(recs),
                 "mean_length_s": float(metrics.seconds(recs).mean()),
                 "fell": int(sum(r["fell"] for r in recs)),
+                "ends_on": sorted({r["ends_on"] for r in recs}),
             }
         )
     )
@@ -220,6 +247,36 @@ def bench(args) -> int:
     return 0
 
 
+def bench_stream(args) -> int:
+    from hmg.bench.stream import bench_stream as measure  # noqa: PLC0415
+    from hmg.bench.stream import markdown  # noqa: PLC0415
+
+    if min(args.workers) < 1:
+        raise ValueError(f"--workers {' '.join(map(str, args.workers))}: expected >= 1")
+    rows = measure(args.dirs, args.workers, args.tmp)
+    print(markdown(rows))
+    print(json.dumps({"bench_stream": rows}))
+    return 0
+
+
+def gpu_check(args) -> int:
+    from hmg.bench import gpu  # noqa: PLC0415
+
+    device = gpu.resolve_device(args.device)  # no GPU: one error line before anything runs
+    os.environ["MUJOCO_GL"] = "disable"  # nothing is rendered: the check must not need the machine's EGL
+    result = gpu.run_check(
+        device,
+        seconds=args.seconds,
+        batch=args.batch,
+        preset_name=args.preset,
+        rollout_batch=args.rollout_batch,
+        compile=not args.no_compile,
+    )
+    print(gpu.markdown(result), end="")
+    print(f"wrote {gpu.output_path()}")
+    return 0
+
+
 # -- the parser ------------------------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     top = Parser(prog="python -m hmg", description=__doc__.split("\n\n")[0])
@@ -237,6 +294,14 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help="a directory with the real MoCapAct small/ and large/ (overrides data.mocapact_dir of the params file)",
     )
+    p = verb(standin, "write a scale's embedded rollouts in the MoCapAct release's layout, 2868 columns (make standin)")
+    _common(p)
+    p.add_argument("--out", default=None, help="the stand-in directory (default: runs/<scale>/standin)")
+    p.add_argument(
+        "--copies", type=int, default=1, help="each clip file this many times, as <clip>_copy<k> (default: 1)"
+    )
+    p.add_argument("--repeat", type=int, default=1, help="each snippet's rollouts this many times (default: 1)")
+    p.add_argument("--workers", type=int, default=2, help="processes over clip files (default: 2)")
     p = verb(locomotion, "measure the expert on locomotion families without writing a dataset (make locomotion)")
     _common(p)
     p.add_argument(
@@ -297,8 +362,8 @@ def parser() -> argparse.ArgumentParser:
         "--prompt",
         default="expert",
         choices=("expert", "replay"),
-        help="expert: the clip's expert drives the prompt; replay: a start-rollout's recorded "
-        "actions from its first state (for MoCapAct data, whose experts are not here)",
+        help="expert: the clip's expert drives the prompt (MoCapAct data: its clip experts, data.experts_dir); "
+        "replay: a start-rollout's recorded actions from its first state",
     )
     p.set_defaults(config_fields=add_arguments(p, RolloutConfig))
     p = verb(calibrate, "the sweep that chose the scale's training recipe (make calibrate)")
@@ -311,6 +376,45 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=10.0, help="seconds per collection measurement (default: 10)")
     p.add_argument("--policy", default=None, help="a run directory with an action head, for the rollout benchmark")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the training benchmark (default: 1)")
+    stream_help = (
+        "window-cache build throughput: a fresh cache of each directory in a child process; input GB, wall s, "
+        "GB/s and peak RSS (make bench-stream DIRS=...; run it alone on an idle machine)"
+    )
+    p = verbs.add_parser("bench-stream", help=stream_help, description=stream_help)
+    p.set_defaults(run=bench_stream)
+    p.add_argument("dirs", nargs="+", metavar="DIR", help="directories of MoCapAct-layout clip files")
+    p.add_argument(
+        "--workers",
+        type=int,
+        nargs="+",
+        default=[2],
+        metavar="N",
+        help="processes over clip files; several numbers measure each in turn (default: 2)",
+    )
+    p.add_argument(
+        "--tmp",
+        default=None,
+        metavar="DIR",
+        help="where the temporary caches go, with room for a tenth of the input (default: the system's temp dir)",
+    )
+    gpu_help = "the paper-scale GPT on one GPU: training steps/s, control steps/s, peak memory (make gpu-check)"
+    p = verbs.add_parser("gpu-check", help=gpu_help, description=gpu_help)
+    p.set_defaults(run=gpu_check)
+    p.add_argument("--device", default="cuda", help="cuda, cuda:N, or cpu for a trial run (default: cuda)")
+    p.add_argument(
+        "--seconds", type=float, default=20.0, help="timed seconds per measurement, after its warm-up (default: 20)"
+    )
+    p.add_argument("--batch", type=int, default=256, help="training batch (default: 256, the paper's)")
+    p.add_argument("--preset", default="paper", help="GPT preset: nano, micro, mini or paper (default: paper)")
+    p.add_argument(
+        "--rollout-batch",
+        type=int,
+        default=64,
+        help="humanoids stepped in lock-step in the control measurement; 0 skips it (default: 64)",
+    )
+    p.add_argument(
+        "--no-compile", action="store_true", help="skip the torch.compile variants (eager fp32 and bf16 only)"
+    )
     return top
 
 

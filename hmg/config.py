@@ -97,7 +97,14 @@ class DataConfig:
     workers: int = 2
     """Processes over clips; results do not depend on it."""
     mocapact_dir: str | None = None
-    """Paper scale: a directory with the real MoCapAct `small/` and `large/` rollout files."""
+    """Paper scale: a directory with the real MoCapAct `small/` and `large/` rollout files (or a stand-in of
+    them, `make standin`); relative to the project's root."""
+    mocap_file: str | None = None
+    """Paper scale: dm_control's CMU 2020 mocap file (cmu_2020_dfe3e9e0.h5) or a stand-in's mocap.h5, the
+    reference that termination and the ghost use; null: an episode ends on a non-foot contact alone."""
+    experts_dir: str | None = None
+    """Paper scale: MoCapAct's released clip experts (<snippet>/eval_rsi/model/), which drive the prompt
+    (they need mocap_file for the start state); null: a start-rollout's recorded actions are replayed."""
 
     def per_family(self, family: str) -> tuple[int, int]:
         """(training, validation) behaviours of `family`."""

@@ -11,6 +11,11 @@ PARAMS = ROOT / "params"
 FIGURES = ROOT / "figures"
 
 
+def project_path(path: str | os.PathLike) -> Path:
+    """A path that a params file gives: absolute, or relative to the project's root."""
+    return ROOT / Path(path).expanduser()
+
+
 def expert_reference(clips_dir: str | os.PathLike, clip: str) -> Path:
     """A behaviour's tracking reference and gains, written by the collection (`<clip>.expert.npz`)."""
     return Path(clips_dir) / f"{clip}.expert.npz"

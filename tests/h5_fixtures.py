@@ -7,8 +7,10 @@ order fails loudly.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from hmg.mocapact.h5 import write_clip_file
@@ -81,3 +83,18 @@ def write_dataset(directory: Path, layout: str, rewards: bool = True, seed: int 
                 written[clip, snippet, i] = {**ep, "code": code}
                 code += 1
     return written
+
+
+def write_long_clips(directory: Path, n: int, episodes: int = 100, T: int = 200) -> list[Path]:
+    """`n` embedded-layout clip files `SYN_long_000`, … of one snippet with `episodes` rollouts of T steps
+    each (28 MB a file at the defaults): the first written, the others copies with their snippet renamed."""
+    directory.mkdir(parents=True, exist_ok=True)
+    rng, first, n_start = np.random.default_rng(0), directory / "SYN_long_000.hdf5", episodes // 2
+    snippet = [make_episode(rng, EMBEDDED_OBSERVABLES, T, code, rewards=False) for code in range(episodes)]
+    write_clip_file(first, {"SYN_long_000-0-210": snippet}, EMBEDDED_OBSERVABLES, n_start, episodes - n_start)
+    paths = [first]
+    for k in range(1, n):
+        paths.append(Path(shutil.copy(first, directory / f"SYN_long_{k:03d}.hdf5")))
+        with h5py.File(paths[-1], "r+") as f:
+            f.move("SYN_long_000-0-210", f"SYN_long_{k:03d}-0-210")
+    return paths

@@ -169,7 +169,7 @@ def test_cache_is_reused_and_keyed_on_its_inputs(dataset, tmp_path, monkeypatch)
     directory, _ = dataset
     first = build_cache(directory, tmp_path, progress=False)
     stamp = (first / "obs.npy").stat().st_mtime_ns
-    monkeypatch.setattr(h5layout, "read_episode_arrays", lambda *a: pytest.fail("the cache was rebuilt"))
+    monkeypatch.setattr(h5layout, "read_episode_values", lambda *a: pytest.fail("the cache was rebuilt"))
     assert build_cache(directory, tmp_path, progress=False) == first
     assert (first / "obs.npy").stat().st_mtime_ns == stamp
     monkeypatch.undo()
@@ -256,10 +256,11 @@ def _edit(path, edit):
 
 
 def _fails(directory, *parts, metadata=True):
-    """The cache build, `inspect_directory` (what `hmg inspect` runs, in one process and in two) and, where
-    the metadata shows the fault, `describe` stop with one message holding `parts`."""
+    """The cache build and `inspect_directory` (what `hmg inspect` runs), each in one process and in two,
+    and, where the metadata shows the fault, `describe` stop with one message holding `parts`."""
     calls = [
         lambda: build_cache(directory, directory.parent / "cache", progress=False),
+        lambda: build_cache(directory, directory.parent / "cache", progress=False, workers=2),
         lambda: inspect_directory(directory),
         lambda: inspect_directory(directory, workers=2),
     ]

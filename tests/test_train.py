@@ -1,6 +1,7 @@
 """Tiny real runs of the training entry point: three regimes, resume after SIGKILL, DDP, bad input."""
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -124,6 +125,35 @@ def test_two_processes_match_one_with_the_same_global_batch(tiny_runs, tmp_path)
     assert_same_weights(
         weights(tmp_path / "one" / "last.pt"), weights(tmp_path / "two" / "last.pt"), atol=1e-5, rtol=1e-4
     )
+
+
+@pytest.mark.skipif(
+    shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists(),
+    reason="torchrun is not installed",
+)
+def test_the_paper_preset_trains_over_two_processes(tiny_runs, tmp_path):
+    """The 57 M-parameter GPT with the paper scale's loss, optimiser and schedule, DDP over 2 CPU processes
+    (a small batch: the steps, not their size, are what this checks)."""
+    paths, _ = tiny_runs
+    args = [*"-m hmg train scratch --scale paper --runs".split(), str(paths.root.parent)]
+    args += "--data large --preset paper --batch-size 4 --steps 2 --val-interval 2 --val-windows 8 --quiet".split()
+    args += ["--out", str(tmp_path / "paper")]
+    link = tmp_path / "runs" / "paper" / "data"
+    link.mkdir(parents=True)
+    for s in ("small", "large"):  # the paper scale's data directories, pointed at the tiny sets
+        (link / s).symlink_to(paths.dataset(s), target_is_directory=True)
+    args[args.index("--runs") + 1] = str(tmp_path / "runs")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    torchrun = str(Path(sys.executable).parent / "torchrun")
+    out = subprocess.run(
+        [torchrun, "--standalone", "--nproc_per_node=2", *args], env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    config = json.loads((tmp_path / "paper" / "config.json").read_text())
+    assert config["world_size"] == 2 and config["parameters"] == 56_931_072
+    assert config["train"]["preset"] == "paper" and config["train"]["loss"] == "gaussian_nll"
+    record = json.loads((tmp_path / "paper" / "record.json").read_text())
+    assert record["steps"] == 2 and math.isfinite(record["best_val_mse"])
 
 
 def test_bad_input(tiny_runs, tmp_path, capsys):

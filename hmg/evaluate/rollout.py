@@ -28,16 +28,18 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hmg.config import RolloutConfig
+from hmg.config import DataConfig, RolloutConfig
+from hmg.evaluate.experts import ClipExpert, find_expert, load_expert
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.mocapact.dataset import describe
+from hmg.mocapact.h5 import DataError
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP, REF_LOOKAHEAD, TERMINATION_ERROR
-from hmg.paths import expert_reference
+from hmg.paths import expert_reference, project_path
 from hmg.seeding import stream
 from hmg.sim import tracking
 from hmg.sim.balance import Statics
 from hmg.sim.expert import build_standing
-from hmg.sim.humanoid import Humanoid
+from hmg.sim.humanoid import STATE_OBSERVABLES, Humanoid, state_from_observables
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,6 +49,8 @@ class Episode:
     start: int
     replay: "Replay | None" = None
     """A recorded start-rollout whose actions drive the prompt (else the expert drives it)."""
+    clip_expert: str | None = None
+    """A MoCapAct clip expert's directory: it drives the prompt from the mocap file's state at `start`."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,21 +65,54 @@ class Replay:
     actions: np.ndarray  # (prompt steps, 56)
 
 
-STATE_OBSERVABLES = (
+MOCAP_FEATURES = (
     "position",
-    "orientation",
-    "joints_pos",
-    "joints_vel",
-    "sensors_velocimeter",
-    "sensors_gyro",
-    "actuator_activation",
+    "quaternion",
+    "joints",
+    "velocity",
+    "angular_velocity",
+    "joints_velocity",
+    "body_positions",
 )
 
 
-def replay_prompt(path: str | os.PathLike, snippet: str, episode: int, steps: int = CONTEXT) -> Replay:
-    """The first `steps` recorded actions of an episode and the physics state of its first row, from
-    the observables that determine it (root position and orientation, root velocities from the
-    velocimeter and gyro at the root's origin, joint angles and velocities, actuator activations)."""
+@dataclass(frozen=True, eq=False)
+class MocapReference:
+    """A clip's reference read from a dm_control mocap file (the CMU 2020 file, or a stand-in's
+    mocap.h5): what termination compares with, in the tracked experts' terms (no expert, no behaviour)."""
+
+    ref_joints: np.ndarray  # (N, 56), observable joint order
+    ref_bodies: np.ndarray  # (N, 31, 3)
+    qpos: np.ndarray  # (N, 7 + 56): the free joint, then the observable joints
+    qvel: np.ndarray  # (N, 6 + 56)
+    behaviour: None = None
+
+
+def mocap_reference(h: Humanoid, path: str | os.PathLike, clip: str) -> MocapReference:
+    """The frames of `clip` in a dm_control mocap file: joint angles (stored in the mocap joint order)
+    and the 31 tracking bodies' positions, as dm_control's tracking task compares them."""
+    with h5py.File(path, "r") as f:
+        key = f"{clip}/walkers/walker_0"
+        if key not in f:
+            raise DataError(f"{path}: key '{key}' is missing, expected the clip's mocap trajectory")
+        w = {k: f[f"{key}/{k}"][()].T for k in MOCAP_FEATURES}
+    joints, bodies = w["joints"], w["body_positions"]
+    n_bodies = len(h.tracking_bodies)
+    if joints.shape[1] != len(h.qpos_idx) or bodies.shape[1] != 3 * n_bodies:
+        raise DataError(
+            f"{path}: key '{key}' holds joints {joints.shape[::-1]} and body_positions {bodies.shape[::-1]}, "
+            f"expected (56, N) and ({3 * n_bodies}, N) of the 2020 CMU humanoid"
+        )
+    order = h.walker.mocap_to_observable_joint_order
+    # The free joint's velocities are stored as dm_control's walker reads them: qvel as it is.
+    qpos = np.c_[w["position"], w["quaternion"], joints[:, order]]
+    qvel = np.c_[w["velocity"], w["angular_velocity"], w["joints_velocity"][:, order]]
+    return MocapReference(joints[:, order], bodies.reshape(len(bodies), n_bodies, 3), qpos, qvel)
+
+
+def replay_prompt(path: str | os.PathLike, snippet: str, episode: int, steps: int | None = CONTEXT) -> Replay:
+    """The first `steps` recorded actions of an episode (None: all of them) and the physics state of its
+    first row (`hmg.sim.humanoid.state_from_observables`)."""
     with h5py.File(path, "r") as f:
         names = f["observable_indices/walker"]
         missing = [n for n in STATE_OBSERVABLES if n not in names]
@@ -83,15 +120,10 @@ def replay_prompt(path: str | os.PathLike, snippet: str, episode: int, steps: in
             raise ValueError(f"{path}: a replayed prompt needs observables {missing} (not stored)")
         row = f[f"{snippet}/{episode}/observations/proprioceptive"][0]
         actions = f[f"{snippet}/{episode}/actions"][:steps].astype(np.float64)
-        o = {n: row[names[n][()]].astype(np.float64) for n in STATE_OBSERVABLES}
-    if len(actions) < steps:
+        o = {n: row[names[n][()]] for n in STATE_OBSERVABLES}
+    if steps is not None and len(actions) < steps:
         raise ValueError(f"{path}: {snippet}/{episode} has {len(actions)} actions, fewer than the {steps} prompt steps")
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, o["orientation"])
-    rotation = o["orientation"].reshape(3, 3)
-    qpos = np.r_[o["position"], quat, o["joints_pos"]]
-    qvel = np.r_[rotation @ o["sensors_velocimeter"], o["sensors_gyro"], o["joints_vel"]]
-    return Replay(qpos, qvel, o["actuator_activation"], actions)
+    return Replay(*state_from_observables(o), actions)
 
 
 def plan_episodes(clips: dict[str, int], cfg: RolloutConfig) -> list[Episode]:
@@ -110,8 +142,10 @@ def plan_episodes(clips: dict[str, int], cfg: RolloutConfig) -> list[Episode]:
 class Policy:
     """A GPT with an action head as a batched controller over FIFO contexts of raw observations."""
 
-    def __init__(self, checkpoint: str | os.PathLike, dropout: bool = False):
-        self.model = model_from_checkpoint(checkpoint)
+    def __init__(self, checkpoint: str | os.PathLike, dropout: bool = False, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        """Where the forward runs; contexts and actions stay numpy arrays on the host."""
+        self.model = model_from_checkpoint(checkpoint).to(self.device)
         if self.model.head_kind != "action":
             raise ValueError(
                 f"{checkpoint}: the model has an {self.model.head_kind} head; a policy needs an "
@@ -124,17 +158,18 @@ class Policy:
     @torch.no_grad()
     def act(self, contexts: np.ndarray) -> np.ndarray:
         """Actions for (B, t, 206) contexts (t <= context): the prediction at the last step, clipped."""
-        out = self.model.forward_last(torch.from_numpy(contexts))
-        return np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
+        out = self.model.forward_last(torch.from_numpy(contexts).to(self.device))
+        return np.clip(out.cpu().numpy().astype(np.float64), -1.0, 1.0)
 
 
 _worker: dict = {}
 
 
-def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> Policy | None:
+def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool, mocap_file: str | None = None) -> Policy | None:
     """Set this process up for `run_batch`: the humanoid, the standing gain cached in `clips_dir`, a
-    cache of tracked references and the policy (None: the expert), which it returns. The pool's
-    initializer; a caller that runs batches in its own process calls it once."""
+    cache of tracked references (a clip without one takes its reference from `mocap_file`, if given)
+    and the policy (None: the expert), which it returns. The pool's initializer; a caller that runs
+    batches in its own process calls it once."""
     torch.set_num_threads(1)
     h = Humanoid()
     _worker.update(
@@ -142,24 +177,37 @@ def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool) -> Polic
         statics=Statics(h),
         standing=build_standing(h, cache_dir=clips_dir),
         clips_dir=Path(clips_dir),
+        mocap_file=mocap_file,
         tracked={},
+        clip_experts={},
         policy=Policy(checkpoint, dropout) if checkpoint else None,
     )
     return _worker["policy"]
 
 
 def tracked_clip(clip: str, required: bool = True):
-    """This worker's tracked expert of `clip`, its reference loaded once (None if it has none and
-    it is not `required`)."""
+    """This worker's tracked expert of `clip`, its reference loaded once; without one, the clip's
+    reference in the worker's mocap file (a `MocapReference`), else None if it is not `required`."""
     cache = _worker["tracked"]
     if clip not in cache:
         path = expert_reference(_worker["clips_dir"], clip)
         if not path.exists():
+            if _worker["mocap_file"] and not required:
+                cache[clip] = mocap_reference(_worker["h"], _worker["mocap_file"], clip)
+                return cache[clip]
             if not required:
                 return None
             raise FileNotFoundError(f"{path}: clip {clip!r} has no expert reference in {_worker['clips_dir']}")
         cache[clip] = tracking.load(_worker["h"], _worker["statics"], _worker["standing"], path)
     return cache[clip]
+
+
+def clip_expert(directory: str) -> ClipExpert:
+    """This worker's MoCapAct clip expert in `directory`, loaded once."""
+    cache = _worker["clip_experts"]
+    if directory not in cache:
+        cache[directory] = load_expert(directory)
+    return cache[directory]
 
 
 def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
@@ -168,7 +216,10 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
     h, policy = _worker["h"], _worker["policy"]
     if cfg.dropout:
         torch.manual_seed(cfg.seed * 7919 + batch_id)
-    tracked = [tracked_clip(e.clip, required=e.replay is None or policy is None) for e in episodes]
+    tracked = [tracked_clip(e.clip, required=e.replay is None and e.clip_expert is None) for e in episodes]
+    experts = [e.clip_expert and clip_expert(e.clip_expert) for e in episodes]
+    # Without a policy the expert continues; a clip without one of ours replays its recording to the end.
+    replayed = [e.replay is not None and getattr(t, "expert", None) is None for e, t in zip(episodes, tracked)]
     datas = [_start(h, e, t) for e, t in zip(episodes, tracked)]
     n = len(episodes)
     # Perturbations draw from their own per-episode stream, so they do not depend on the batching.
@@ -183,13 +234,17 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
     fell = np.zeros(n, dtype=bool)
     active = np.ones(n, dtype=bool)
     for step in range(cfg.max_steps):
+        if policy is None:  # a replayed expert ends where its recording ends
+            active &= [not r or step < len(e.replay.actions) for e, r in zip(episodes, replayed)]
         idx = np.flatnonzero(active)
         if not len(idx):
             break
         if step < cfg.prompt_steps or policy is None:  # no policy: the expert continues (the Real row)
             actions = [
                 episodes[i].replay.actions[step]
-                if step < cfg.prompt_steps and episodes[i].replay
+                if episodes[i].replay and (step < cfg.prompt_steps or replayed[i])
+                else experts[i].act(obs[i][-1][None], experts[i].time_in_clip(episodes[i].start, step))[0]
+                if experts[i]
                 else tracked[i].expert.label(datas[i], episodes[i].start + step)
                 for i in idx
             ]
@@ -220,6 +275,12 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
 def _start(h: Humanoid, episode: Episode, tracked) -> mujoco.MjData:
     """The physics state an episode starts from: the reference's at its start frame, or a replay's."""
     d = h.new_data()
+    if episode.clip_expert is not None:  # MoCapAct's start: the mocap frame, activations at rest
+        qpos, qvel = np.zeros(h.model.nq), np.zeros(h.model.nv)
+        qpos[:7], qpos[h.qpos_idx] = tracked.qpos[episode.start, :7], tracked.qpos[episode.start, 7:]
+        qvel[:6], qvel[h.dof_idx] = tracked.qvel[episode.start, :6], tracked.qvel[episode.start, 6:]
+        h.set_state(d, qpos, qvel)
+        return d
     if episode.replay is None:
         tracked.expert.reset(d, episode.start)
         return d
@@ -257,7 +318,8 @@ def _record(
     qpos = np.array(qpos, dtype=np.float32)
     return {
         "clip": e.clip,
-        "family": tracked.behaviour.family if tracked else "",
+        "family": tracked.behaviour.family if tracked is not None and tracked.behaviour else "",
+        "ends_on": "contact" if tracked is None else "contact and error",
         "episode": e.index,
         "start": e.start,
         "prompt": "replay" if e.replay else "expert",
@@ -271,16 +333,53 @@ def _record(
     }
 
 
-def plan_replays(data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConfig) -> list[Episode]:
-    """Replayed prompts: per snippet, its first start-rollouts (at most episodes_per_clip)."""
+def plan_clip_experts(
+    data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConfig, experts_dir: str | os.PathLike
+) -> list[Episode]:
+    """MoCapAct's motion completion with its clip experts: per snippet, episodes_per_clip start frames
+    drawn uniformly in [start, end − 5 − 31) from (seed, clip, snippet, i) (or the snippet's start), each
+    prompted by the expert whose snippet covers it; the start state is the mocap file's frame."""
+    out = []
+    for info in describe(data_dir, clips, check_episodes=False):
+        for s in info.snippets:
+            expert = str(find_expert(experts_dir, info.clip_id, s.start, s.end))
+            last = max(s.end - REF_LOOKAHEAD - (CONTEXT - 1), s.start + 1)
+            for i in range(cfg.episodes_per_clip):
+                rng = stream(cfg.seed, info.clip_id, s.start, i)
+                start = s.start if cfg.start == "clip_start" else int(rng.integers(s.start, last))
+                out.append(Episode(info.clip_id, len(out), start, clip_expert=expert))
+    return out
+
+
+def plan_release(
+    data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConfig, data: DataConfig, whole: bool = False
+) -> dict:
+    """`evaluate`'s plan on linked MoCapAct data (or a stand-in), which has no expert references of ours:
+    MoCapAct's clip experts as prompts where `data.experts_dir` is given (they continue without a
+    policy), else replayed start-rollouts (`whole`: the recording to its end without a policy), and
+    `data.mocap_file` as the termination reference."""
+    if data.experts_dir:
+        if not data.mocap_file:
+            raise ValueError("data.experts_dir: the clip experts start from the mocap file's frames: give mocap_file")
+        episodes = plan_clip_experts(data_dir, clips, cfg, project_path(data.experts_dir))
+    else:
+        episodes = plan_replays(data_dir, clips, cfg, whole)
+    return {"episodes": episodes, "mocap_file": data.mocap_file and project_path(data.mocap_file)}
+
+
+def plan_replays(
+    data_dir: str | os.PathLike, clips: list[str], cfg: RolloutConfig, whole: bool = False
+) -> list[Episode]:
+    """Replayed prompts: per snippet, its first start-rollouts (at most episodes_per_clip). `whole`: each
+    replay holds the recording's every action, so that without a policy the recorded expert rollout is
+    replayed open-loop to its end (the Real row of MoCapAct data without its clip experts)."""
     out = []
     for info in describe(data_dir, clips, check_episodes=False):
         for s in info.snippets:
             for i in range(min(s.n_start, cfg.episodes_per_clip)):
                 if s.lengths[i] >= cfg.prompt_steps:
-                    out.append(
-                        Episode(info.clip_id, len(out), s.start, replay_prompt(info.path, s.name, i, cfg.prompt_steps))
-                    )
+                    replay = replay_prompt(info.path, s.name, i, None if whole else cfg.prompt_steps)
+                    out.append(Episode(info.clip_id, len(out), s.start, replay))
     return out
 
 
@@ -292,9 +391,12 @@ def evaluate(
     progress: bool = True,
     episodes: list[Episode] | None = None,
     desc: str = "episodes",
+    mocap_file: str | os.PathLike | None = None,
 ) -> list[dict]:
     """Motion-completion records for every planned episode (checkpoint None: the expert itself).
-    `episodes` overrides the plan (e.g. replayed prompts from `plan_replays`)."""
+    `episodes` overrides the plan (e.g. replayed prompts from `plan_replays`); `mocap_file` gives the
+    termination reference of clips without an expert reference (MoCapAct data: dm_control's CMU 2020
+    file), without which such an episode ends on a non-foot contact alone (`ends_on` in each record)."""
     if checkpoint is not None:
         Policy(checkpoint)  # fail here, with a clear message, not inside a worker
     if episodes is None:
@@ -305,7 +407,12 @@ def evaluate(
     # Batches of at most batch_size, as even as the workers allow (results do not depend on batching).
     size = max(1, min(cfg.batch_size, -(-len(episodes) // max(1, cfg.workers))))
     jobs = [(episodes[i : i + size], cfg, b) for b, i in enumerate(range(0, len(episodes), size))]
-    init = (str(clips_dir), None if checkpoint is None else str(checkpoint), cfg.dropout)
+    init = (
+        str(clips_dir),
+        None if checkpoint is None else str(checkpoint),
+        cfg.dropout,
+        mocap_file and str(mocap_file),
+    )
     with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=start_worker, initargs=init) as pool:
         batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc=desc, unit="batch", disable=not progress))
     return [r for batch in batches for r in batch]

@@ -105,6 +105,44 @@ def loss_fn(
     return mse, mse
 
 
+class NonFiniteLoss(ArithmeticError):
+    """A step's loss is NaN or infinite; raised before the optimiser touches the weights."""
+
+    def __init__(self, loss: float):
+        super().__init__(f"loss is {loss}")
+        self.loss = loss
+
+
+def mixed_precision(device: torch.device, bf16: bool | None = None) -> torch.autocast:
+    """The autocast that runs train under: bf16 on CUDA, off elsewhere (`bf16` overrides)."""
+    enabled = device.type == "cuda" if bf16 is None else bf16
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def train_step(
+    net,
+    model: GPT,
+    optimizer: torch.optim.Optimizer,
+    cfg: TrainConfig,
+    obs: torch.Tensor,
+    target: torch.Tensor,
+    autocast: torch.autocast,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One optimiser step on a batch, as every run takes it: the loss under `autocast`, a finite-loss
+    check (a host sync), then backward, gradient clipping at `cfg.grad_clip` and the update.
+    `net` is what runs the forward (the model, its DDP wrapper or its compiled form); `model` holds
+    the parameters. Returns (training loss, mean squared error)."""
+    with autocast:
+        loss, mse = loss_fn(net, model.normalise, cfg, obs, target)
+    if not torch.isfinite(loss):
+        raise NonFiniteLoss(loss.item())
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    optimizer.step()
+    return loss, mse
+
+
 def check_normalisation(ckpt_path: Path, mean: np.ndarray, var: np.ndarray, model: GPT, data: str) -> None:
     """A pretrained trunk only fits data of the same kind: the statistics must broadly agree."""
     cm, cv = model.obs_mean.numpy(), model.obs_var.numpy()
@@ -175,6 +213,12 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     return final
 
 
+def cache_workers(n_files: int) -> int:
+    """Processes that build a window cache: the release's hundreds of clip files in parallel (the same
+    bytes for any number), a few files in this process, where starting workers costs more than it saves."""
+    return min(os.cpu_count() or 1, 8) if n_files >= 64 else 1
+
+
 def datasets(
     cfg: TrainConfig, data_dir: Path, cache_dir: Path, world: World, progress: bool
 ) -> tuple[WindowDataset, WindowDataset]:
@@ -185,8 +229,8 @@ def datasets(
     if world.main:  # one process builds the cache, the others then find it
         made = []
         try:
-            build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=progress, made=made)
-            build_cache(data_dir, cache_dir, val_clips, 1.0, progress=progress, made=made)
+            for clips, fraction in ((train_clips, cfg.fraction), (val_clips, 1.0)):
+                build_cache(data_dir, cache_dir, clips, fraction, progress, made, cache_workers(len(clips)))
         except DataError:  # a run refused for its data leaves no cache behind
             remove_made(made)
             raise
@@ -290,7 +334,7 @@ class Run:
         net = model if world.size == 1 else torch.nn.parallel.DistributedDataParallel(model)
         if cfg.compile:
             net = torch.compile(net)
-        autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=world.device.type == "cuda")
+        autocast = mixed_precision(world.device)
         bar = tqdm(total=cfg.steps, initial=self.step, desc=cfg.name, disable=not (progress and world.main))
         t0, samples = time.perf_counter(), 0
         wall0 = time.perf_counter() - _wall(self.log)  # a resumed run's clock goes on
@@ -304,17 +348,13 @@ class Run:
                 torch.from_numpy(a).to(world.device, non_blocking=True)
                 for a in train_set.batch(batch_indices(cfg, step, len(train_set), world))
             )
-            with autocast:
-                loss, mse = loss_fn(net, model.normalise, cfg, obs, tgt)
-            if not torch.isfinite(loss):
+            try:
+                loss, mse = train_step(net, model, optimizer, cfg, obs, tgt, autocast)
+            except NonFiniteLoss as e:
                 raise TrainingError(
-                    f"{cfg.name}: loss is {loss.item()} at step {step}; the last good "
+                    f"{cfg.name}: loss is {e.loss} at step {step}; the last good "
                     f"checkpoint is {self.last if self.last.exists() else '(none yet)'}"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
+                ) from None
             self.step += 1
             step = self.step
             samples += cfg.batch_size

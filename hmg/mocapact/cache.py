@@ -8,27 +8,41 @@ Cache format (one directory `windows-<key>` per set of inputs, written as a tmp 
   `episode_snippet`, `episode_number` (int32, the `<snippet>/<i>` group); per snippet `snippet_clip`
   (int32), `snippet_weight` (int64, clip-length up-sampling weight); per window `window_episode`
   (int32) and `window_start` (int32).
-* `meta.json`: the key (hash of the inputs), the inputs, clip ids, snippet names and counts.
+* `meta.json`: the key (hash of the inputs), the inputs, clip ids, snippet names and counts, and the
+  build's throughput: `input_bytes`, `seconds`, `workers` (not part of the key).
+
+The build holds a few episodes per process whatever the input size: each episode's rows go to their
+precomputed offsets by positioned writes, and the per-window index is written in chunks.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
+import multiprocessing as mp
 import os
 import pickle
 import shutil
+import time
+import zipfile
+from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 from tqdm import tqdm
 
 from hmg.mocapact import h5
-from hmg.mocapact.dataset import clip_files, describe, describe_clip, n_windows
+from hmg.mocapact.dataset import clip_files, describe, describe_clip
 from hmg.mocapact.h5 import METRICS_FILE, DataError
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, GPT_OBSERVABLES, OBS_DIM
 
 CACHE_FORMAT = 2  # 2: fractions counted over S+R
+FLOAT32 = np.dtype(np.float32)
+WINDOW_CHUNK = 4096  # episodes per chunk of the per-window index (a few MB of it in memory at a time)
+log = logging.getLogger(__name__)
 
 
 def _cache_key(data_dir: Path, clips: list[str], fraction: float) -> str:
@@ -44,6 +58,101 @@ def _cache_key(data_dir: Path, clips: list[str], fraction: float) -> str:
     return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
 
 
+@dataclass(frozen=True)
+class _ClipTask:
+    """One clip file's share of a build: its kept episodes and the rows they go to."""
+
+    path: Path
+    obs_file: Path
+    act_file: Path
+    obs_start: int
+    """Byte offset of row 0 in `obs_file` (after the .npy header); `act_start` likewise."""
+    act_start: int
+    snippets: tuple[str, ...]
+    """The clip's snippet names; then one entry per kept episode in the arrays below."""
+    snippet: np.ndarray
+    """Index into `snippets`."""
+    number: np.ndarray
+    """The episode's group `<snippet>/<number>`."""
+    length: np.ndarray
+    """Its number of actions T."""
+    obs_row: np.ndarray
+    """Its first row in `obs_file`; `act_row` in `act_file`."""
+    act_row: np.ndarray
+
+
+def _preallocate(path: Path, rows: int, width: int) -> int:
+    """A float32 (rows, width) .npy with the header np.save writes and its data not yet written (a sparse
+    file); returns the data's byte offset."""
+    header = {"descr": np.lib.format.dtype_to_descr(FLOAT32), "fortran_order": False, "shape": (rows, width)}
+    with open(path, "wb") as fh:
+        np.lib.format.write_array_header_1_0(fh, header)
+        start = fh.tell()
+        fh.truncate(start + rows * width * FLOAT32.itemsize)
+    return start
+
+
+def _pwrite(fd: int, rows: np.ndarray, offset: int) -> None:
+    """Write `rows` at byte `offset`: a positioned write leaves nothing in this process's memory, where a
+    memory map's dirty pages would count towards its RSS and grow with the output."""
+    view = memoryview(np.ascontiguousarray(rows)).cast("B")
+    while view:
+        written = os.pwrite(fd, view, offset)
+        view, offset = view[written:], offset + written
+
+
+def _copy_clip(task: _ClipTask) -> int:
+    """Copy one clip file's kept episodes into the cache's arrays; return the bytes read: the sizes of their
+    `proprioceptive` (every column is read) and `mean_actions` datasets."""
+    read, obs_fd, act_fd = 0, os.open(task.obs_file, os.O_WRONLY), os.open(task.act_file, os.O_WRONLY)
+    try:
+        with h5.open_clip(task.path) as f:
+            columns = h5.read_gpt_columns(f, task.path)
+            for n, i, T, obs_row, act_row in zip(task.snippet, task.number, task.length, task.obs_row, task.act_row):
+                snippet, i, T = task.snippets[n], int(i), int(T)
+                datasets = h5.episode_datasets(f, task.path, snippet, i, T, columns)
+                obs, act = h5.read_episode_values(task.path, snippet, i, T, columns, datasets)
+                _pwrite(obs_fd, obs, task.obs_start + int(obs_row) * OBS_DIM * FLOAT32.itemsize)
+                _pwrite(act_fd, act, task.act_start + int(act_row) * ACT_DIM * FLOAT32.itemsize)
+                read += sum(d.nbytes for d in datasets)
+    finally:
+        os.close(obs_fd)
+        os.close(act_fd)
+    return read
+
+
+def _window_chunks(counts: np.ndarray, starts: bool) -> Iterator[np.ndarray]:
+    """Per window, a chunk of episodes at a time: its episode, or (`starts`) its start step."""
+    for first in range(0, len(counts), WINDOW_CHUNK):
+        c = counts[first : first + WINDOW_CHUNK]
+        if starts:
+            yield np.arange(c.sum(), dtype=np.int32) - np.repeat((np.cumsum(c) - c).astype(np.int32), c)
+        else:
+            yield np.repeat(np.arange(first, first + len(c), dtype=np.int32), c)
+
+
+def _write_npz(path: Path, entries: dict[str, tuple[np.dtype, int, Iterable[np.ndarray]]]) -> None:
+    """What np.savez writes (one uncompressed .npy per name, the same bytes), each 1-D entry (dtype, length,
+    chunks) written chunk by chunk."""
+    with zipfile.ZipFile(path, "w", allowZip64=True) as z:
+        for name, (dtype, n, chunks) in entries.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": (n,)}
+                np.lib.format.write_array_header_1_0(fh, header)
+                for chunk in chunks:
+                    fh.write(np.ascontiguousarray(chunk, dtype))
+
+
+def _figure(x: float) -> str:
+    """Three significant figures, all digits from 1000 on (never an exponent there)."""
+    return f"{x:.3g}" if x < 1000 else f"{x:.0f}"
+
+
+def _whole(a: np.ndarray) -> tuple[np.dtype, int, tuple[np.ndarray]]:
+    """A whole array as a `_write_npz` entry."""
+    return a.dtype, len(a), (a,)
+
+
 def build_cache(
     data_dir: str | Path,
     cache_dir: str | Path,
@@ -51,13 +160,19 @@ def build_cache(
     fraction: float = 1.0,
     progress: bool = True,
     made: list[Path] | None = None,
+    workers: int = 1,
 ) -> Path:
     """Build (or reuse) the window cache of `clips` (default: all) at `fraction`; return its directory.
 
     The directory is `cache_dir/windows-<key>`, the key hashing the inputs (including each file's size
-    and mtime, so rewritten data gets a new cache). NaN/inf in the GPT columns or labels fail here, and
-    leave nothing behind. `made` collects the directories this call created (`remove_made` undoes them).
+    and mtime, so rewritten data gets a new cache). `workers` processes copy whole clip files, each
+    episode to its precomputed rows, so the cache is the same file for any number of them. NaN/inf in the
+    GPT columns or labels fail here, naming the first bad file in clip order, and leave nothing behind.
+    `made` collects the directories this call created (`remove_made` undoes them).
     """
+    if workers < 1:
+        raise ValueError(f"workers: {workers}, expected >= 1")
+    t0 = time.perf_counter()
     data_dir, cache_dir = Path(data_dir), Path(cache_dir)
     infos = describe(data_dir, clips, check_episodes=False)
     clips = [c.clip_id for c in infos]
@@ -65,11 +180,14 @@ def build_cache(
     final = cache_dir / f"windows-{key}"
     if (final / "meta.json").is_file() and json.loads((final / "meta.json").read_text())["key"] == key:
         return final
-    snippets = [(ci, s) for ci, c in enumerate(infos) for s in c.snippets]
-    episodes = [(n, i) for n, (_, s) in enumerate(snippets) for i in s.episodes(fraction)]  # (snippet, i)
-    length = np.array([snippets[n][1].lengths[i] for n, i in episodes], dtype=np.int64)
-    obs_offset = np.concatenate([[0], np.cumsum(length + 1)[:-1]]).astype(np.int64)
-    act_offset = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64)
+    snippets = [s for c in infos for s in c.snippets]
+    snippet_clip = np.repeat(np.arange(len(infos), dtype=np.int32), [len(c.snippets) for c in infos])
+    kept = [np.array(s.episodes(fraction), dtype=np.int32) for s in snippets]
+    episode_snippet = np.repeat(np.arange(len(snippets), dtype=np.int32), [len(k) for k in kept])
+    episode_number = np.concatenate(kept)
+    length = np.concatenate([np.array(s.lengths, dtype=np.int64)[k] for s, k in zip(snippets, kept)])
+    obs_offset, act_offset = np.cumsum(length + 1) - (length + 1), np.cumsum(length) - length
+    windows = np.maximum(length - (CONTEXT - 1), 0)  # n_windows of each episode
     created = [p for p in reversed([cache_dir, *cache_dir.parents]) if not p.exists()]
     if made is not None:
         made.extend(created)
@@ -78,43 +196,57 @@ def build_cache(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        obs = np.lib.format.open_memmap(tmp / "obs.npy", "w+", np.float32, (int((length + 1).sum()), OBS_DIM))
-        act = np.lib.format.open_memmap(tmp / "mean_actions.npy", "w+", np.float32, (int(length.sum()), ACT_DIM))
-        e = 0  # episodes are grouped by clip, in clip order
-        for ci, c in enumerate(tqdm(infos, desc="window cache", unit="clip", disable=not progress)):
-            with h5.open_clip(c.path) as f:
-                columns = h5.read_gpt_columns(f, c.path)
-                while e < len(episodes) and snippets[episodes[e][0]][0] == ci:
-                    snippet, i = snippets[episodes[e][0]][1], episodes[e][1]
-                    o, a = h5.read_episode_arrays(f, c.path, snippet.name, i, int(length[e]), columns)
-                    obs[obs_offset[e] : obs_offset[e] + len(o)], act[act_offset[e] : act_offset[e] + len(a)] = o, a
-                    e += 1
-        obs.flush(), act.flush()
-        del obs, act
-        window_episode = np.repeat(np.arange(len(length), dtype=np.int32), [n_windows(T) for T in length])
-        window_start = np.concatenate([np.arange(n_windows(T), dtype=np.int32) for T in length])
-        np.savez(
+        obs_start = _preallocate(tmp / "obs.npy", int(length.sum() + len(length)), OBS_DIM)
+        act_start = _preallocate(tmp / "mean_actions.npy", int(length.sum()), ACT_DIM)
+        bounds = np.searchsorted(snippet_clip[episode_snippet], np.arange(len(infos) + 1))  # episodes by clip
+        local = episode_snippet - np.searchsorted(snippet_clip, snippet_clip)[episode_snippet]  # snippet in clip
+        tasks = [
+            _ClipTask(
+                c.path,
+                tmp / "obs.npy",
+                tmp / "mean_actions.npy",
+                obs_start,
+                act_start,
+                tuple(s.name for s in c.snippets),
+                *(a[lo:hi] for a in (local, episode_number, length, obs_offset, act_offset)),
+            )
+            for c, lo, hi in zip(infos, bounds, bounds[1:])
+        ]
+        workers = min(workers, len(tasks))
+        with ExitStack() as stack:  # in clip order, so the first bad file is the one reported
+            if workers == 1:
+                copied = map(_copy_clip, tasks)
+            else:  # leaving the block on an error stops every worker
+                copied = stack.enter_context(mp.get_context("fork").Pool(workers)).imap(_copy_clip, tasks)
+            input_bytes = sum(tqdm(copied, total=len(tasks), desc="window cache", unit="clip", disable=not progress))
+        _write_npz(
             tmp / "index.npz",
-            episode_obs_offset=obs_offset,
-            episode_act_offset=act_offset,
-            episode_length=length,
-            episode_snippet=np.array([n for n, _ in episodes], dtype=np.int32),
-            episode_number=np.array([i for _, i in episodes], dtype=np.int32),
-            snippet_clip=np.array([ci for ci, _ in snippets], dtype=np.int32),
-            snippet_weight=np.array([s.upsampling_weight for _, s in snippets], dtype=np.int64),
-            window_episode=window_episode,
-            window_start=window_start,
+            {
+                "episode_obs_offset": _whole(obs_offset),
+                "episode_act_offset": _whole(act_offset),
+                "episode_length": _whole(length),
+                "episode_snippet": _whole(episode_snippet),
+                "episode_number": _whole(episode_number),
+                "snippet_clip": _whole(snippet_clip),
+                "snippet_weight": _whole(np.array([s.upsampling_weight for s in snippets], dtype=np.int64)),
+                "window_episode": (np.int32, int(windows.sum()), _window_chunks(windows, starts=False)),
+                "window_start": (np.int32, int(windows.sum()), _window_chunks(windows, starts=True)),
+            },
         )
+        seconds = time.perf_counter() - t0
         meta = {
             "key": key,
             "format": CACHE_FORMAT,
             "data_dir": str(data_dir.resolve()),
             "fraction": fraction,
             "clips": clips,
-            "snippets": [s.name for _, s in snippets],
+            "snippets": [s.name for s in snippets],
             "episodes": len(length),
-            "obs_rows": int((length + 1).sum()),
-            "windows": len(window_episode),
+            "obs_rows": int(length.sum() + len(length)),
+            "windows": int(windows.sum()),
+            "input_bytes": int(input_bytes),
+            "seconds": round(seconds, 3),
+            "workers": workers,
         }
         (tmp / "meta.json").write_text(json.dumps(meta))
         try:
@@ -131,6 +263,11 @@ def build_cache(
         raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    gb = input_bytes / 1e9
+    log.info(
+        f"window cache: {_figure(gb)} GB of HDF5 in {_figure(seconds)} s ({_figure(gb / max(seconds, 1e-9))} GB/s, "
+        f"{workers} worker{'s' if workers > 1 else ''})"
+    )
     return final
 
 

@@ -90,9 +90,10 @@ def describe_clip(path: str | Path, check_episodes: bool = True, values: bool = 
         for name in h5.snippet_names(f, path):
             lengths = h5.episode_lengths(f, path, name, n_start, n_rsi)
             for i, T in enumerate(lengths) if check_episodes or values else ():
-                widths.add(h5.check_episode(f, path, name, i, int(T), columns))
+                datasets = h5.episode_datasets(f, path, name, i, int(T), columns)
+                widths.add(datasets[0].shape[1])
                 if values:
-                    h5.read_checked_episode(f, path, name, i, int(T), columns)
+                    h5.read_episode_values(path, name, i, int(T), columns, datasets)
             start, end = h5.parse_snippet(name, path.stem)
             snippets.append(SnippetInfo(name, start, end, n_start, tuple(int(T) for T in lengths)))
     if len(widths) > 1:

@@ -247,7 +247,20 @@ def read(
     rows: slice = slice(None),
 ) -> np.ndarray:
     """Read `f[key][rows]` after checking its shape (None: any size) and dtype kind ('f', 'i', 'b')."""
-    ds = node(f, path, key)
+    return read_dataset(node(f, path, key), path, key, shape, kind, expected, rows)
+
+
+def read_dataset(
+    ds: h5py.Dataset,
+    path: str | Path,
+    key: str,
+    shape: tuple[int | None, ...],
+    kind: str,
+    expected: str,
+    rows: slice = slice(None),
+) -> np.ndarray:
+    """`read` of the dataset `key`, already looked up: a lookup takes about 0.1 ms, a quarter of reading a
+    200-step episode of 2868 columns from the page cache."""
     if len(ds.shape) != len(shape) or any(s is not None and s != d for s, d in zip(shape, ds.shape)):
         raise bad(path, key, f"has shape {ds.shape}, expected {expected}")
     if ds.dtype.kind not in kind:
@@ -306,38 +319,49 @@ def proprio_key(snippet: str, episode: int) -> str:
     return f"{snippet}/{episode}/observations/proprioceptive"
 
 
-def check_episode(f: h5py.File, path: str | Path, snippet: str, episode: int, T: int, columns: np.ndarray) -> int:
-    """Check the shapes of one episode against T (metadata only); return its proprio width."""
+def episode_datasets(
+    f: h5py.File, path: str | Path, snippet: str, episode: int, T: int, columns: np.ndarray
+) -> tuple[h5py.Dataset, h5py.Dataset]:
+    """The `proprioceptive` and `mean_actions` datasets of one episode, their shapes checked against T and
+    the columns (metadata only)."""
     okey, akey = proprio_key(snippet, episode), f"{snippet}/{episode}/mean_actions"
-    ds = node(f, path, okey)
-    if len(ds.shape) != 2 or ds.shape[0] != T + 1 or ds.shape[1] <= columns.max():
+    obs = node(f, path, okey)
+    if len(obs.shape) != 2 or obs.shape[0] != T + 1 or obs.shape[1] <= columns.max():
         raise bad(
             path,
             okey,
-            f"has shape {ds.shape}, expected (T+1, D) with T = {T} from the episode "
+            f"has shape {obs.shape}, expected (T+1, D) with T = {T} from the episode "
             f"lengths and D > {columns.max()} (observable_indices)",
         )
-    shape = node(f, path, akey).shape
-    if shape != (T, ACT_DIM):
-        raise bad(path, akey, f"has shape {shape}, expected (T, {ACT_DIM}) with T = {T} from the episode lengths")
-    return ds.shape[1]
+    act = node(f, path, akey)
+    if act.shape != (T, ACT_DIM):
+        raise bad(path, akey, f"has shape {act.shape}, expected (T, {ACT_DIM}) with T = {T} from the episode lengths")
+    return obs, act
 
 
 def read_episode_arrays(
     f: h5py.File, path: str | Path, snippet: str, episode: int, T: int, columns: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Selected proprio columns (T+1, len(columns)) and mean actions (T, 56), float32, checked finite."""
-    check_episode(f, path, snippet, episode, T, columns)
-    return read_checked_episode(f, path, snippet, episode, T, columns)
+    datasets = episode_datasets(f, path, snippet, episode, T, columns)
+    return read_episode_values(path, snippet, episode, T, columns, datasets)
 
 
-def read_checked_episode(
-    f: h5py.File, path: str | Path, snippet: str, episode: int, T: int, columns: np.ndarray
+def read_episode_values(
+    path: str | Path,
+    snippet: str,
+    episode: int,
+    T: int,
+    columns: np.ndarray,
+    datasets: tuple[h5py.Dataset, h5py.Dataset],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """`read_episode_arrays` of an episode whose shapes `check_episode` has passed."""
+    """`read_episode_arrays` of an episode whose `episode_datasets` are at hand."""
     okey, akey = proprio_key(snippet, episode), f"{snippet}/{episode}/mean_actions"
-    obs = read(f, path, okey, (T + 1, None), "f", f"(T+1, D) with T = {T}")[:, columns].astype(np.float32)
-    act = read(f, path, akey, (T, ACT_DIM), "f", f"(T, {ACT_DIM}) with T = {T}").astype(np.float32)
+    # Whole rows, then the columns: as fast as selecting the GPT's 5 column blocks of a 2868-column row in HDF5
+    # (5.4 vs 5.6 GB/s page-cached, 1.9 vs 1.6 evicted), faster than h5py's list (3.7) or per-block (2.3) reads.
+    obs = read_dataset(datasets[0], path, okey, (T + 1, None), "f", f"(T+1, D) with T = {T}")[:, columns]
+    act = read_dataset(datasets[1], path, akey, (T, ACT_DIM), "f", f"(T, {ACT_DIM}) with T = {T}")
+    obs, act = obs.astype(np.float32, copy=False), act.astype(np.float32, copy=False)
     check_finite(obs, path, okey, columns)
     check_finite(act, path, akey)
     return obs, act

@@ -34,6 +34,32 @@ FOOT_BODIES = ("lfoot", "ltoes", "rfoot", "rtoes")
 LEG_AND_SPINE_PARTS = ("femur", "tibia", "foot", "toes", "lowerback", "upperback", "thorax")
 
 
+# The observables that determine the physics state (docs/protocols.md): root position and orientation,
+# root velocities from the velocimeter and gyro at the root's origin, joint angles and velocities,
+# actuator activations.
+STATE_OBSERVABLES = (
+    "position",
+    "orientation",
+    "joints_pos",
+    "joints_vel",
+    "sensors_velocimeter",
+    "sensors_gyro",
+    "actuator_activation",
+)
+
+
+def state_from_observables(o: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(qpos, qvel, act) in the layout root-then-observable-joints (free joint 7 + 56, 6 + 56) from one
+    row's `STATE_OBSERVABLES`; exact up to the float32 of the stored row."""
+    o = {n: np.asarray(o[n], dtype=np.float64) for n in STATE_OBSERVABLES}
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, o["orientation"])
+    rotation = o["orientation"].reshape(3, 3)
+    qpos = np.r_[o["position"], quat, o["joints_pos"]]
+    qvel = np.r_[rotation @ o["sensors_velocimeter"], o["sensors_gyro"], o["joints_vel"]]
+    return qpos, qvel, o["actuator_activation"]
+
+
 def is_leg_or_spine(name: str) -> bool:
     return any(part in name for part in LEG_AND_SPINE_PARTS)
 

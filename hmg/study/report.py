@@ -220,6 +220,32 @@ def _introduction(x: _Inputs) -> list[str]:
         "the same prompts (paired episodes). Intervals are 95 % bootstrap intervals that resample training seeds, "
         "then episodes; p-values are two-sided permutation tests over the pooled episodes.",
         "",
+        *_release_protocol(x),
+    ]
+
+
+def _release_protocol(x: _Inputs) -> list[str]:
+    """On linked MoCapAct data (or its stand-in): what drives the prompt and what an episode ends on."""
+    d = x.study.params.data
+    if not d.mocapact_dir:
+        return []
+    ends = sorted({r["ends_on"] for recs in x.records.values() for r in recs if "ends_on" in r})
+    prompt = (
+        f"MoCapAct's clip experts ({d.experts_dir}) drive each prompt and, without a policy, the Real row"
+        if d.experts_dir
+        else "No clip experts are given: each prompt replays a start-rollout's recorded actions open-loop from its "
+        "first recorded state, and the Real row replays the whole recording (so it lasts at most the recording)"
+    )
+    reference = (
+        f"the mocap file {d.mocap_file} is the termination reference: an episode ends on a non-foot contact with "
+        "the floor while the tracking error exceeds 0.3"
+        if d.mocap_file
+        else "no mocap file is given (data.mocap_file): an episode ends on a non-foot contact with the floor alone"
+    )
+    return [
+        f"Data: MoCapAct's layout from {d.mocapact_dir}. {prompt}; {reference} (episodes end on: "
+        f"{', '.join(ends) or 'no episodes'}).",
+        "",
     ]
 
 

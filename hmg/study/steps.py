@@ -29,10 +29,11 @@ from hmg.config import (
 from hmg.evaluate import metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
-from hmg.evaluate.rollout import evaluate
+from hmg.evaluate.rollout import evaluate, plan_release
 from hmg.io import save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.learn.train import train
+from hmg.mocapact import h5
 from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_frames, describe, read_split, summary
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES
@@ -121,6 +122,13 @@ class Study:
         by_spec = {spec: name for name, spec in self.models.items()}
         return [by_spec[self.sized(regime, r)] for r in sorted(sizes)]
 
+    def release_episodes(self, clips, cfg: RolloutConfig, whole: bool = False) -> dict:
+        """`evaluate`'s plan on linked MoCapAct data (`plan_release`: MoCapAct's clip experts or replayed
+        start-rollouts, the mocap file as the reference); {} on the embedded data."""
+        if not self.params.data.mocapact_dir:
+            return {}
+        return plan_release(self.paths.dataset("large"), list(clips), cfg, self.params.data, whole)
+
     def seeds_of(self, name: str, seeds=None) -> tuple[int, ...]:
         """The training seeds of a model: the main ones (or `seeds`), or the ablations'."""
         if name not in self.models:
@@ -167,7 +175,8 @@ def build_data(study: Study, progress: bool = True) -> pd.DataFrame:
     """Collect (or link) Small and Large; the expert-quality table; the dataset-size table."""
     params, paths = study.params, study.paths
     if params.data.mocapact_dir:
-        collect.link_mocapact(params.data.mocapact_dir, paths)
+        collect.link_mocapact(params.data.mocapact_dir, paths, params.data)
+        release_expert_quality(study)
     else:
         expert_quality_table(collect.collect(params.data, paths, progress), paths.figures, params)
     paper = {"small": 51_780, "large": 517_800}  # MoCapAct: 20 / 200 rollouts x 2589 snippets
@@ -203,6 +212,44 @@ def build_data(study: Study, progress: bool = True) -> pd.DataFrame:
             " a nested subset drawn by the same experts with the same noise. MoCapAct's clips are mostly locomotion."
         )
     save_table(table, paths.figures, "datasets", caption)
+    return table
+
+
+def release_expert_quality(study: Study) -> pd.DataFrame:
+    """The clip experts' quality as linked MoCapAct data records it (`expert_quality.*`): per split, the
+    share of episodes that ended early (tracking error > 0.3) and the mean normalised episode length and
+    return of the start- and random-start rollouts (`*_metrics`), where the files hold them."""
+    data_dir = study.paths.dataset("large")
+    rows = []
+    for split in ("train", "val"):
+        early, norms = [], {"start_metrics": [], "rsi_metrics": [], "returns": []}
+        for clip in read_split(data_dir, split):
+            path = data_dir / f"{clip}.hdf5"
+            with h5.open_clip(path) as f:
+                for snippet in h5.snippet_names(f, path):
+                    early.append(h5.read(f, path, f"{snippet}/early_termination", (None,), "b", "(S+R,) bool"))
+                    for group in ("start_metrics", "rsi_metrics"):
+                        for key, into in (("norm_episode_lengths", group), ("norm_episode_returns", "returns")):
+                            if f"{snippet}/{group}/{key}" in f:
+                                norms[into].append(f[f"{snippet}/{group}/{key}"][()])
+        mean = lambda parts: float(np.concatenate(parts).mean()) if parts else float("nan")  # noqa: E731
+        rows.append(
+            {
+                "split": split,
+                "episodes": int(sum(len(e) for e in early)),
+                "ended early": mean(early),
+                "norm. length, start-rollouts": mean(norms["start_metrics"]),
+                "norm. length, random-start": mean(norms["rsi_metrics"]),
+                "norm. return": mean(norms["returns"]),
+            }
+        )
+    table = pd.DataFrame(rows)
+    caption = (
+        f"Expert quality, scale `{study.scale}`, from the Large set's per-snippet metrics (the clip experts' "
+        "rollouts with action noise σ = 0.1): ended early = tracking error above 0.3 before the snippet's end; "
+        "normalised length and return as MoCapAct defines them (nan: not in the files)."
+    )
+    save_table(table, study.figures, "expert_quality", caption)
     return table
 
 
@@ -354,7 +401,15 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
             "trained": None if model is None else json.loads((model / "record.json").read_text()),
         }
         if not (path.exists() and load_meta(path).get("config") == config):
-            records = evaluate(model, clips, paths.clips, cfg, progress=progress, desc=f"{name} s{seed} {condition}")
+            records = evaluate(
+                model,
+                clips,
+                paths.clips,
+                cfg,
+                progress=progress,
+                desc=f"{name} s{seed} {condition}",
+                **study.release_episodes(clips, cfg, whole=model is None),
+            )
             if keep is not None:
                 records = [{k: v for k, v in r.items() if k not in RAGGED or k in keep} for r in records]
             save_records(records, path, made_by, config)
