@@ -117,7 +117,7 @@ bench: $(NB_DIR)/03_models.ipynb
 # STREAM_TMP (default: the system temp dir) needs room for a tenth of the input; run it alone on an idle machine.
 bench-stream: $(ENV)
 	@test -n "$(DIRS)" || { echo 'usage: make bench-stream DIRS="DIR ..." [WORKERS="1 2 4"] [STREAM_TMP=DIR]'; exit 2; }
-	$(PY) -m hmg bench-stream $(DIRS) $(if $(WORKERS),--workers $(WORKERS)) $(if $(STREAM_TMP),--tmp $(STREAM_TMP))
+	$(PY) -m hmg bench-stream $(DIRS) $(if $(WORKERS),--workers $(WORKERS)) $(if $(STREAM_TMP),--tmp $(STREAM_TMP)) $(if $(EVICT),--evict)
 
 # The paper-scale GPT on one GPU, in one command of a few minutes (python -m hmg gpu-check --help): training
 # steps/s in fp32 and bf16, eager and compiled, batched control steps/s, peak GPU memory and the verdict on

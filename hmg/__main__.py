@@ -253,7 +253,7 @@ def bench_stream(args) -> int:
 
     if min(args.workers) < 1:
         raise ValueError(f"--workers {' '.join(map(str, args.workers))}: expected >= 1")
-    rows = measure(args.dirs, args.workers, args.tmp)
+    rows = measure(args.dirs, args.workers, args.tmp, args.evict)
     print(markdown(rows))
     print(json.dumps({"bench_stream": rows}))
     return 0
@@ -396,6 +396,11 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="where the temporary caches go, with room for a tenth of the input (default: the system's temp dir)",
+    )
+    p.add_argument(
+        "--evict",
+        action="store_true",
+        help="drop the clip files' pages from the page cache before each build, so that it reads the disk",
     )
     gpu_help = "the paper-scale GPT on one GPU: training steps/s, control steps/s, peak memory (make gpu-check)"
     p = verbs.add_parser("gpu-check", help=gpu_help, description=gpu_help)

@@ -311,6 +311,8 @@ class StudyConfig:
     """Episodes per behaviour in the stress protocols (the pushes: every behaviour)."""
     continuation_seconds: float = 3.0
     """The continuation metric: joint error to the reference over this long after the prompt."""
+    gain_windows: int = 256
+    """Validation windows of the feedback gains (‖∂a/∂o‖; one backward pass per action dimension)."""
     scaling_rollouts: tuple[int, ...] = ()
     """The data-scaling curve: rollouts per snippet (start- and random-start ones together) of each
     from-scratch size, nested subsets of Large (Small and Large among them); empty: no curve."""
@@ -328,7 +330,7 @@ class StudyConfig:
                 (_distinct(v) and all(r > 0 for r in v), f"{k}: {v}, expected distinct rollout counts > 0")
                 for k, v in (("scaling_rollouts", self.scaling_rollouts), ("finetune_rollouts", self.finetune_rollouts))
             ),
-            *positive(self, "push_seconds", "continuation_seconds"),
+            *positive(self, "push_seconds", "continuation_seconds", "gain_windows"),
             *at_least(self, 0, "long_noise"),
             (all(p > 0 for p in self.pushes), f"pushes: {self.pushes}, expected impulses > 0"),
             (self.long_seconds >= 0, f"long_seconds: {self.long_seconds}, expected >= 0 (0: no long condition)"),

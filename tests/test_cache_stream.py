@@ -100,6 +100,9 @@ def test_bench_stream_peak_rss_does_not_grow_with_the_input(tmp_path, capsys):
     assert rows[0]["worker_peak_rss_mb"] is None and rows[2]["worker_peak_rss_mb"] > 0
     assert all(r["gb_per_s"] > 0 and r["page_cache"].startswith("may be cached") for r in rows)
     assert not any((tmp_path / "tmp").iterdir())
+    assert main(["bench-stream", dirs[0], "--workers", "1", "--tmp", str(tmp_path / "tmp"), "--evict"]) == 0
+    (evicted,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["bench_stream"]
+    assert evicted["page_cache"] == "evicted before the build (posix_fadvise)" and evicted["gb_per_s"] > 0
 
 
 def test_bench_stream_bad_input(tmp_path, capsys):

@@ -2,14 +2,17 @@
 
 Each build runs in a fresh process, so its peak RSS is the build's alone: a new cache of the directory in
 a temporary folder, timed by the build itself (`meta.json`'s `seconds`, from listing the files to the
-rename). The page cache cannot be dropped without root, so each row notes whether the clip files fit in
-the memory available before the build (then a repeat reads them from memory, not the disk).
+rename). The page cache cannot be dropped without root; `evict` asks the kernel to drop the clip files'
+pages before each build (posix_fadvise DONTNEED, which it honours for pages not in use), so that the build
+reads the disk (a virtual disk may still be cached by its host). Otherwise each row notes whether the clip
+files fit in the memory available before the build (then a repeat reads them from memory, not the disk).
 """
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import resource
 import tempfile
 from pathlib import Path
@@ -77,17 +80,34 @@ def _build_in_child(data_dir: str, tmp: str | None, workers: int) -> dict:
     return result
 
 
-def bench_stream(dirs: list[str | Path], workers: list[int], tmp: str | Path | None = None) -> list[dict]:
+def evict(paths: list[Path]) -> None:
+    """Ask the kernel to drop the files' pages from the page cache."""
+    for path in paths:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def bench_stream(
+    dirs: list[str | Path], workers: list[int], tmp: str | Path | None = None, evicted: bool = False
+) -> list[dict]:
     """One row per directory and worker count: input GB (the HDF5 values read), wall s, GB/s, peak RSS of
-    the building process and of its largest worker, and whether the input may have been page-cached."""
+    the building process and of its largest worker, and whether the input may have been page-cached
+    (`evicted`: its pages dropped before each build)."""
     files = {str(d): clip_files(d) for d in dirs}  # bad input fails before the first build
     rows = []
     for data_dir, paths in files.items():
         file_bytes = sum(p.stat().st_size for p in paths)
         for n in dict.fromkeys(min(n, len(paths)) for n in workers):  # a build has at most one worker a file
+            if evicted:
+                evict(paths)
             available = _meminfo("MemAvailable")
             row = _build_in_child(data_dir, None if tmp is None else str(tmp), n)
-            if file_bytes <= available:
+            if evicted:
+                page_cache = "evicted before the build (posix_fadvise)"
+            elif file_bytes <= available:
                 page_cache = "may be cached (files fit in available memory)"
             else:
                 page_cache = "partly cached at most (files exceed available memory)"

@@ -730,14 +730,14 @@ def qualitative_figure(study: Study, records: dict, family: str, names, n_frames
 
 
 # -- 05 why the stress protocol ranks the models as it does ----------------------------------------------------
-def feedback_gains(study: Study, names, seeds=None, windows: int = 256) -> pd.DataFrame:
+def feedback_gains(study: Study, names, seeds=None) -> pd.DataFrame:
     """How strongly each policy's action answers its current observation: the Frobenius norm of
     ∂a_t/∂o_t at the last position of validation windows (the same windows for every model), o in units of
     each dimension's normalisation std, over all of it and per observable group; mean and 95 % interval over
     windows, seeds pooled (`feedback_gains.*`). A policy of higher gain amplifies execution noise more."""
     data_dir = study.paths.dataset("large")
     val = WindowDataset(build_cache(data_dir, study.paths.cache, read_split(data_dir, "val"), 1.0, progress=False))
-    idx = np.random.default_rng(0).choice(len(val), min(windows, len(val)), replace=False)
+    idx = np.random.default_rng(0).choice(len(val), min(study.config.gain_windows, len(val)), replace=False)
     obs = torch.from_numpy(val.batch(np.sort(idx))[0])
     offsets = np.cumsum([0, *(d for _, d in GPT_OBSERVABLES)])
     groups = {
