@@ -8,7 +8,7 @@ in this list (tests/test_layout.py checks it):
     files, parameters  io, paths,        -                               -
                        config, seeding
     data format        mocapact/         inspect DIR                     -
-    embedded dataset   sim/              data, locomotion                data, locomotion
+    embedded dataset   sim/              data, locomotion, standin       data, locomotion, standin
     learning           learn/            train REGIME, model             pretrain, models, ablation
     evaluation         evaluate/         evaluate                        durability, metrics
     the study          study/            calibrate                       figures (notebooks/), calibrate

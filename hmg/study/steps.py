@@ -29,15 +29,15 @@ from hmg.config import (
 from hmg.evaluate import metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
-from hmg.evaluate.rollout import evaluate, plan_release
+from hmg.evaluate.rollout import evaluate, mocap_reference, plan_release
 from hmg.io import save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.learn.train import train
 from hmg.mocapact import h5
 from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_frames, describe, read_split, summary
-from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES
-from hmg.paths import RunPaths
+from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES, REF_LOOKAHEAD
+from hmg.paths import RunPaths, project_path
 from hmg.sim import collect
 from hmg.sim.clips import family_of
 from hmg.sim.expert import build_standing
@@ -692,23 +692,47 @@ def continuation_table(study: Study, records: dict, names, split: str = "val") -
 
 
 # -- 07 qualitative ---------------------------------------------------------------------------------------------
-def qualitative_figure(study: Study, records: dict, family: str, names, n_frames: int = 6, video_every: int = 2):
-    """One behaviour of `family`, the same episode for each model (one row each), and an mp4 per model."""
+def qualitative_groups(study: Study) -> list[str]:
+    """What 07_qualitative renders: three in-place and three stepping families of the embedded data, or the
+    first three validation clips of MoCapAct data (whose clips have no family)."""
+    if study.params.data.mocapact_dir:
+        return read_split(study.paths.dataset("large"), "val")[:3]
+    return ["wave", "squat", "combo", "march", "turn", "walk"]
+
+
+def _ghost(study: Study, h: Humanoid, record: dict) -> np.ndarray | None:
+    """The reference pose at every step of a record: the expert's of our own clips, else the mocap file's."""
+    reference = reference_qpos(study.paths.clips, record)
+    mocap = study.params.data.mocap_file
+    if reference is not None or not mocap:
+        return reference
+    ref = mocap_reference(h, project_path(mocap), record["clip"])
+    frames = np.minimum(record["start"] + np.arange(len(record["qpos"])), len(ref.qpos) - 1 - REF_LOOKAHEAD)
+    qpos = np.zeros((len(frames), h.model.nq))
+    qpos[:, :7], qpos[:, h.qpos_idx] = ref.qpos[frames, :7], ref.qpos[frames, 7:]
+    return qpos
+
+
+def qualitative_figure(study: Study, records: dict, group: str, names, n_frames: int = 6, video_every: int = 2):
+    """One behaviour of `group` (a family, or a clip), the same episode for each model (one row each), and an
+    mp4 per model."""
     by_model = {
-        n: {(r["clip"], r["episode"]): r for r in pooled(records, n, "val") if r["family"] == family} for n in names
+        n: {(r["clip"], r["episode"]): r for r in pooled(records, n, "val") if group in (r["family"], r["clip"])}
+        for n in names
     }
     common = sorted(set.intersection(*(set(v) for v in by_model.values())))
     if not common:
-        print(f"no validation episode of family {family!r} at scale {study.scale!r}: skipped")
+        print(f"no validation episode of {group!r} at scale {study.scale!r}: skipped")
         return None
     key = common[0]
-    renderer = Renderer(Humanoid(), 320, 240)
+    h = Humanoid()
+    renderer = Renderer(h, 320, 240)
     horizon = min(len(by_model[n][key]["qpos"]) for n in names)
     times = np.linspace(0, horizon - 1, n_frames).astype(int)
     fig, axes = plt.subplots(len(names), n_frames, figsize=(2.0 * n_frames, 1.7 * len(names)), squeeze=False)
     for row, name in enumerate(names):
         record = by_model[name][key]
-        reference = reference_qpos(study.paths.clips, record)
+        reference = _ghost(study, h, record)
         for col, t in enumerate(times):
             axes[row, col].imshow(
                 renderer.frame(record["qpos"][t], None if reference is None else reference[t], t < CONTEXT)
@@ -717,7 +741,7 @@ def qualitative_figure(study: Study, records: dict, family: str, names, n_frames
             axes[row, col].set_xticks([]), axes[row, col].set_yticks([])
         axes[row, 0].set_ylabel(name, fontsize=8)
         frames = renderer.episode(record["qpos"], reference, CONTEXT, every=video_every)
-        save_video(frames, study.figures / "videos" / f"{family}-{name}.mp4", every=video_every)
+        save_video(frames, study.figures / "videos" / f"{group}-{name}.mp4", every=video_every)
     renderer.close()
     fig.suptitle(
         f"{key[0]}, start frame {by_model[names[0]][key]['start']}: red = expert prompt, bronze = policy, "
@@ -725,7 +749,7 @@ def qualitative_figure(study: Study, records: dict, family: str, names, n_frames
         fontsize=8,
     )
     fig.subplots_adjust(wspace=0.03, hspace=0.25)
-    save_figure(fig, study.figures, f"qualitative_{family}")
+    save_figure(fig, study.figures, f"qualitative_{group}")
     return fig
 
 
