@@ -67,7 +67,7 @@ def data(args) -> int:
     paths = RunPaths.for_scale(params.scale, args.runs)
     mocapact_dir = args.mocapact_dir or params.data.mocapact_dir
     if mocapact_dir:
-        collect.link_mocapact(mocapact_dir, paths, params.data)
+        collect.link_mocapact(mocapact_dir, paths)
         return 0
     if params.scale == "paper":
         raise ValueError(

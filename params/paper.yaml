@@ -8,8 +8,6 @@ data:
   mocapact_dir: null
   mocap_file: null       # dm_control's CMU 2020 mocap file (cmu_2020_dfe3e9e0.h5): termination's reference
   experts_dir: null      # MoCapAct's clip experts (<snippet>/eval_rsi/model/): they drive the prompt
-  small_rollouts: 10     # S = R per snippet of the release's sets
-  large_rollouts: 100
 # MoCapAct's GPT and recipe (docs/protocols.md): 8 layers, 8 heads, width 768, context 32,
 # dropout 0.1, batch 256, AdamW (0.9, 0.95), weight decay 0.1, clip 1.0, no schedule, validation every
 # 50 k steps. The paper pretrains for 2 M steps at lr 3e-6 and fine-tunes for 400 k steps at 3e-7.

@@ -8,8 +8,6 @@ data:
   mocapact_dir: runs/smoke/standin   # small/ and large/ in the release's layout
   mocap_file: runs/smoke/standin/mocap.h5
   experts_dir: null                  # no MoCapAct clip experts in a stand-in: prompts are replayed
-  small_rollouts: 1                  # the stand-in's S = R per snippet (the release: 10 and 100)
-  large_rollouts: 2
 train:
   budget: 5              # pretraining and every from-scratch run 5 steps, fine-tuning 1 (paper: 2 M, 400 K)
   common: {preset: paper, batch_size: 256, lr: 3.0e-6, schedule: constant, warmup: 0,

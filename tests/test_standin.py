@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from hmg.config import DataConfig, RolloutConfig
+from hmg.config import RolloutConfig, load_params
 from hmg.evaluate import rollout
 from hmg.mocapact.dataset import describe, inspect_directory, read_split
 from hmg.mocapact.h5 import DataError
@@ -20,6 +20,7 @@ from hmg.sim import collect, standin, tracking
 from hmg.sim.balance import Statics
 from hmg.sim.expert import build_standing
 from hmg.sim.humanoid import Humanoid
+from hmg.study.steps import ModelSpec, Study, build_data
 from tests.test_experts import write_expert
 
 COLUMNS = observable_indices(MOCAPACT_OBSERVABLES)
@@ -103,10 +104,21 @@ def test_the_mocap_reference_is_the_trackers(tiny_runs, humanoid):
 
 def test_the_paper_path_on_the_stand_in(stand_in, tmp_path, monkeypatch):
     paths, out = stand_in
-    linked = RunPaths("rehearsal", tmp_path / "rehearsal")
-    with pytest.raises(DataError, match=r"n_start_rollouts, n_rsi_rollouts are \(1, 1\), expected \(10, 10\)"):
-        collect.link_mocapact(out, linked, DataConfig(small_rollouts=10, large_rollouts=100))
-    collect.link_mocapact(out, linked, DataConfig(small_rollouts=1, large_rollouts=2))
+    linked = RunPaths("paper", tmp_path / "paper")
+    collect.link_mocapact(out, linked)
+    # The study's sizes on linked data are the files' own (the release: 20 and 200 rollouts per snippet).
+    study = Study(load_params("paper"), linked)
+    assert [study.rollouts_per_snippet(s) for s in ("small", "large")] == [2, 4]
+    assert study.sized("scratch", 4) == ModelSpec("scratch", "large", 1.0)
+    # `make data SCALE=paper MOCAPACT=DIR` linked it: the study reads it as is, its quality from its metrics.
+    assert list(build_data(study, progress=False)["episodes"]) == [
+        sum(len(c.snippets) * 2 for c in describe(out / "small")),
+        sum(len(c.snippets) * 4 for c in describe(out / "large")),
+    ]
+    quality = (linked.figures / "expert_quality.csv").read_text()
+    assert quality.startswith("split,episodes,ended early") and len(quality.splitlines()) == 3
+    with pytest.raises(ValueError, match="the paper scale reads the real MoCapAct data"):
+        build_data(Study(load_params("paper"), RunPaths("paper", tmp_path / "bare")), progress=False)
     data = linked.dataset("large")
     val = read_split(data, "val")
     cfg = RolloutConfig(episodes_per_clip=1, max_steps=60, workers=1)

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 from hmg.config import DataConfig
 from hmg.io import atomic_path, write_json, write_text
 from hmg.mocapact.dataset import clip_files
-from hmg.mocapact.h5 import DataError, open_clip, rollout_counts, write_clip_file, write_dataset_metrics
+from hmg.mocapact.h5 import write_clip_file, write_dataset_metrics
 from hmg.mocapact.layout import EMBEDDED_OBSERVABLES, REF_LOOKAHEAD
 from hmg.paths import ROOT, RunPaths, expert_reference, project_path
 from hmg.seeding import stream
@@ -259,23 +259,12 @@ def merge_mocap(clips_dir: Path, names: list[str]) -> Path:
     return out
 
 
-def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths, cfg: DataConfig | None = None) -> None:
+def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths) -> None:
     """Paper scale: point runs/<scale>/data/{small,large} at the real MoCapAct rollout directories (or a
-    stand-in of them). With `cfg`, each set's rollouts per snippet must be its small_rollouts /
-    large_rollouts (S = R), which the study's dataset sizes count on. The data's fingerprint is the clip
-    files' names and sizes: linking other files discards what was trained or evaluated on the previous ones."""
+    stand-in of them). The data's fingerprint is the clip files' names and sizes: linking other files
+    discards what was trained or evaluated on the previous ones."""
     sources = {s: project_path(mocapact_dir).resolve() / s for s in SETS}
     listing = [(s, p.name, p.stat().st_size) for s in SETS for p in clip_files(sources[s])]  # clear error if none
-    if cfg is not None:
-        for s, expected in zip(SETS, (cfg.small_rollouts, cfg.large_rollouts)):
-            first = clip_files(sources[s])[0]
-            with open_clip(first) as f:
-                counts = rollout_counts(f, first)
-            if counts != (expected, expected):
-                raise DataError(
-                    f"{first}: n_start_rollouts, n_rsi_rollouts are {counts}, expected ({expected}, {expected}) as "
-                    f"data.{s}_rollouts says (the release: 10 for small, 100 for large)"
-                )
     _stamp(paths, hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:16])
     paths.data.mkdir(parents=True, exist_ok=True)
     for s, source in sources.items():

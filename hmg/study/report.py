@@ -13,6 +13,7 @@ from hmg.config import LOCOMOTION_FAMILIES, budget_steps
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
+from hmg.paths import ROOT
 from hmg.study.steps import MODELS, Study, interval, per_seed, pooled, seed_groups, stress_tables
 
 # The paper's numbers (hmg-paper.tex): durability on its 63 validation clips, and its Table of scores.
@@ -227,7 +228,7 @@ def _introduction(x: _Inputs) -> list[str]:
 def _release_protocol(x: _Inputs) -> list[str]:
     """On linked MoCapAct data (or its stand-in): what drives the prompt and what an episode ends on."""
     d = x.study.params.data
-    if not d.mocapact_dir:
+    if not x.study.linked:
         return []
     ends = sorted({r["ends_on"] for recs in x.records.values() for r in recs if "ends_on" in r})
     prompt = (
@@ -242,8 +243,10 @@ def _release_protocol(x: _Inputs) -> list[str]:
         if d.mocap_file
         else "no mocap file is given (data.mocap_file): an episode ends on a non-foot contact with the floor alone"
     )
+    source = x.study.paths.dataset("large").resolve().parent
+    shown = source.relative_to(ROOT) if source.is_relative_to(ROOT) else source
     return [
-        f"Data: MoCapAct's layout from {d.mocapact_dir}. {prompt}; {reference} (episodes end on: "
+        f"Data: MoCapAct's layout from {shown}. {prompt}; {reference} (episodes end on: "
         f"{', '.join(ends) or 'no episodes'}).",
         "",
     ]

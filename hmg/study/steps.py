@@ -35,7 +35,7 @@ from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.learn.train import train
 from hmg.mocapact import h5
 from hmg.mocapact.cache import WindowDataset, build_cache
-from hmg.mocapact.dataset import clip_frames, describe, read_split, summary
+from hmg.mocapact.dataset import clip_files, clip_frames, describe, read_split, summary
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES, REF_LOOKAHEAD
 from hmg.paths import RunPaths, project_path
 from hmg.sim import collect
@@ -102,7 +102,7 @@ class Study:
     def sized(self, regime: str, rollouts: int) -> ModelSpec:
         """The model trained on the first `rollouts` rollouts per snippet (start and random-start ones in
         proportion): a share of Small where Small holds that many, else of Large (Small is nested in Large)."""
-        small, large = (2 * r for r in (self.params.data.small_rollouts, self.params.data.large_rollouts))
+        small, large = (self.rollouts_per_snippet(s) for s in ("small", "large"))
         if not 0 < rollouts <= large:
             raise ValueError(f"study: {rollouts} rollouts per snippet, expected 1 to Large's {large}")
         return (
@@ -111,10 +111,25 @@ class Study:
             else ModelSpec(regime, "large", rollouts / large)
         )
 
+    @property
+    def linked(self) -> bool:
+        """Whether the data is linked MoCapAct data (or a stand-in of it): by data.mocapact_dir, or by
+        `make data MOCAPACT=DIR`'s links."""
+        return bool(self.params.data.mocapact_dir) or self.paths.dataset("large").is_symlink()
+
     def rollouts_of(self, spec: ModelSpec) -> int:
         """Rollouts per snippet of a model's training set."""
+        return round(spec.fraction * self.rollouts_per_snippet(spec.data))
+
+    def rollouts_per_snippet(self, name: str) -> int:
+        """S + R of a set: the params' for the embedded data, the files' own for linked MoCapAct data (the
+        release: 20 and 200)."""
         d = self.params.data
-        return round(spec.fraction * 2 * (d.small_rollouts if spec.data == "small" else d.large_rollouts))
+        if not self.linked:
+            return 2 * (d.small_rollouts if name == "small" else d.large_rollouts)
+        first = clip_files(self.paths.dataset(name))[0]
+        with h5.open_clip(first) as f:
+            return sum(h5.rollout_counts(f, first))
 
     def scaling_names(self, regime: str) -> list[str]:
         """The scaling curve's models of a regime, smallest set first."""
@@ -125,7 +140,7 @@ class Study:
     def release_episodes(self, clips, cfg: RolloutConfig, whole: bool = False) -> dict:
         """`evaluate`'s plan on linked MoCapAct data (`plan_release`: MoCapAct's clip experts or replayed
         start-rollouts, the mocap file as the reference); {} on the embedded data."""
-        if not self.params.data.mocapact_dir:
+        if not self.linked:
             return {}
         return plan_release(self.paths.dataset("large"), list(clips), cfg, self.params.data, whole)
 
@@ -175,8 +190,14 @@ def build_data(study: Study, progress: bool = True) -> pd.DataFrame:
     """Collect (or link) Small and Large; the expert-quality table; the dataset-size table."""
     params, paths = study.params, study.paths
     if params.data.mocapact_dir:
-        collect.link_mocapact(params.data.mocapact_dir, paths, params.data)
+        collect.link_mocapact(params.data.mocapact_dir, paths)
+    if study.linked:
         release_expert_quality(study)
+    elif params.scale == "paper":
+        raise ValueError(
+            "the paper scale reads the real MoCapAct data: set data.mocapact_dir in params/paper.yaml, or "
+            "link it first (make data SCALE=paper MOCAPACT=DIR, with DIR/small and DIR/large)"
+        )
     else:
         expert_quality_table(collect.collect(params.data, paths, progress), paths.figures, params)
     paper = {"small": 51_780, "large": 517_800}  # MoCapAct: 20 / 200 rollouts x 2589 snippets
@@ -200,7 +221,7 @@ def build_data(study: Study, progress: bool = True) -> pd.DataFrame:
         )
     table = pd.DataFrame(rows)
     caption = f"Datasets of scale `{params.scale}` beside MoCapAct's."
-    if not params.data.mocapact_dir:
+    if not study.linked:
         d = params.data
         moving = [f for f in d.families if f in LOCOMOTION_FAMILIES]
         still = [f for f in d.families if f not in LOCOMOTION_FAMILIES]
@@ -695,7 +716,7 @@ def continuation_table(study: Study, records: dict, names, split: str = "val") -
 def qualitative_groups(study: Study) -> list[str]:
     """What 07_qualitative renders: three in-place and three stepping families of the embedded data, or the
     first three validation clips of MoCapAct data (whose clips have no family)."""
-    if study.params.data.mocapact_dir:
+    if study.linked:
         return read_split(study.paths.dataset("large"), "val")[:3]
     return ["wave", "squat", "combo", "march", "turn", "walk"]
 
