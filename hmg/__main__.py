@@ -177,7 +177,7 @@ def evaluate(args) -> int:
         checkpoint = resolve_checkpoint(args.model)  # a run's best.pt or last.pt is named by its run directory
         run = checkpoint.parent.name if checkpoint.name in ("best.pt", "last.pt") else checkpoint.stem
         training_seed = load_checkpoint(checkpoint)["train_config"]["seed"]
-    if params.data.mocapact_dir:  # MoCapAct data: its clip experts (data.experts_dir) or replays
+    if params.data.mocapact_dir or data_dir.is_symlink():  # MoCapAct data: its clip experts or replays
         data = params.data if args.prompt == "expert" else dataclasses.replace(params.data, experts_dir=None)
         if args.prompt == "expert" and not data.experts_dir:
             raise ValueError(

@@ -3,6 +3,7 @@ the 2868 columns there and true, the stand-in linked and read as the release wou
 termination reference, replayed prompts, and MoCapAct clip experts (in their released format) driving the
 prompt."""
 
+import json
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
+from hmg.__main__ import main
 from hmg.config import RolloutConfig, load_params
 from hmg.evaluate import rollout
 from hmg.mocapact.dataset import describe, inspect_directory, read_split
@@ -102,7 +104,7 @@ def test_the_mocap_reference_is_the_trackers(tiny_runs, humanoid):
         rollout.mocap_reference(humanoid, paths.clips / "mocap.h5", "SYN_ghost_000")
 
 
-def test_the_paper_path_on_the_stand_in(stand_in, tmp_path, monkeypatch):
+def test_the_paper_path_on_the_stand_in(stand_in, tmp_path, monkeypatch, capsys):
     paths, out = stand_in
     linked = RunPaths("paper", tmp_path / "paper")
     collect.link_mocapact(out, linked)
@@ -117,6 +119,13 @@ def test_the_paper_path_on_the_stand_in(stand_in, tmp_path, monkeypatch):
     ]
     quality = (linked.figures / "expert_quality.csv").read_text()
     assert quality.startswith("split,episodes,ended early") and len(quality.splitlines()) == 3
+    # The command line on the same links: replayed prompts, no mocap file in params/paper.yaml.
+    cli = ["evaluate", "--scale", "paper", "--runs", str(tmp_path), "--episodes-per-clip", "1", "--quiet"]
+    cli += ["--max-steps", "40", "--workers", "1", "--protocol", "cli-standin"]
+    assert main([*cli, "--prompt", "replay"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["ends_on"] == ["contact"]
+    assert main([*cli, "--prompt", "expert"]) == 2
+    assert "gives no data.experts_dir (MoCapAct's clip experts); give it, or --prompt replay" in capsys.readouterr().err
     with pytest.raises(ValueError, match="the paper scale reads the real MoCapAct data"):
         build_data(Study(load_params("paper"), RunPaths("paper", tmp_path / "bare")), progress=False)
     data = linked.dataset("large")
