@@ -159,6 +159,7 @@ def evaluate(args) -> int:
     from hmg.evaluate import metrics, records, rollout  # noqa: PLC0415
     from hmg.learn.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: PLC0415
     from hmg.mocapact.dataset import clip_frames, read_split  # noqa: PLC0415
+    from hmg.sim import collect  # noqa: PLC0415
 
     params = load_params(args.scale)
     source, given = _overrides(args, args.config_fields)
@@ -177,7 +178,7 @@ def evaluate(args) -> int:
         checkpoint = resolve_checkpoint(args.model)  # a run's best.pt or last.pt is named by its run directory
         run = checkpoint.parent.name if checkpoint.name in ("best.pt", "last.pt") else checkpoint.stem
         training_seed = load_checkpoint(checkpoint)["train_config"]["seed"]
-    if params.data.mocapact_dir or data_dir.is_symlink():  # MoCapAct data: its clip experts or replays
+    if collect.is_linked(paths, params.data):  # MoCapAct data: its clip experts or replays
         data = params.data if args.prompt == "expert" else dataclasses.replace(params.data, experts_dir=None)
         if args.prompt == "expert" and not data.experts_dir:
             raise ValueError(

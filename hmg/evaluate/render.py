@@ -13,6 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from hmg.evaluate.rollout import mocap_reference
 from hmg.io import atomic_path
 from hmg.mocapact.layout import CONTROL_TIMESTEP, REF_LOOKAHEAD
 from hmg.paths import expert_reference
@@ -96,11 +97,20 @@ def filmstrip(frames: np.ndarray, times_s: list[float]):
     return fig
 
 
-def reference_qpos(clips_dir: str | os.PathLike, record: dict) -> np.ndarray | None:
-    """The reference pose at every step of a motion-completion record (None without a reference)."""
+def reference_qpos(
+    clips_dir: str | os.PathLike,
+    record: dict,
+    humanoid: Humanoid | None = None,
+    mocap_file: str | os.PathLike | None = None,
+) -> np.ndarray | None:
+    """The reference pose at every step of a motion-completion record: our expert's, else (given the
+    humanoid) the clip's in `mocap_file`, as MoCapAct data has it; None without a reference."""
     path = expert_reference(clips_dir, record["clip"])
-    if not path.exists():
+    if path.exists():
+        ref = np.load(path)["qpos"]
+    elif humanoid is not None and mocap_file is not None:
+        ref = humanoid.model_qpos(mocap_reference(humanoid, mocap_file, record["clip"]).qpos)
+    else:
         return None
-    ref = np.load(path)["qpos"]
     frames = np.minimum(record["start"] + np.arange(len(record["qpos"])), len(ref) - 1 - REF_LOOKAHEAD)
     return ref[frames]

@@ -276,19 +276,12 @@ def _start(h: Humanoid, episode: Episode, tracked) -> mujoco.MjData:
     """The physics state an episode starts from: the reference's at its start frame, or a replay's."""
     d = h.new_data()
     if episode.clip_expert is not None:  # MoCapAct's start: the mocap frame, activations at rest
-        qpos, qvel = np.zeros(h.model.nq), np.zeros(h.model.nv)
-        qpos[:7], qpos[h.qpos_idx] = tracked.qpos[episode.start, :7], tracked.qpos[episode.start, 7:]
-        qvel[:6], qvel[h.dof_idx] = tracked.qvel[episode.start, :6], tracked.qvel[episode.start, 6:]
-        h.set_state(d, qpos, qvel)
-        return d
-    if episode.replay is None:
+        h.set_state(d, h.model_qpos(tracked.qpos[episode.start]), h.model_qvel(tracked.qvel[episode.start]))
+    elif episode.replay is None:
         tracked.expert.reset(d, episode.start)
-        return d
-    r = episode.replay
-    qpos, qvel = np.zeros(h.model.nq), np.zeros(h.model.nv)
-    qpos[:7], qpos[h.qpos_idx] = r.qpos[:7], r.qpos[7:]
-    qvel[:6], qvel[h.dof_idx] = r.qvel[:6], r.qvel[6:]
-    h.set_state(d, qpos, qvel, r.act)
+    else:
+        r = episode.replay
+        h.set_state(d, h.model_qpos(r.qpos), h.model_qvel(r.qvel), r.act)
     return d
 
 

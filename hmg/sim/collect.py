@@ -259,6 +259,12 @@ def merge_mocap(clips_dir: Path, names: list[str]) -> Path:
     return out
 
 
+def is_linked(paths: RunPaths, cfg: DataConfig) -> bool:
+    """Whether a scale's data is MoCapAct data (or a stand-in of it): named by data.mocapact_dir, or linked
+    by `make data MOCAPACT=DIR` (`link_mocapact`)."""
+    return bool(cfg.mocapact_dir) or paths.dataset("large").is_symlink()
+
+
 def link_mocapact(mocapact_dir: str | os.PathLike, paths: RunPaths) -> None:
     """Paper scale: point runs/<scale>/data/{small,large} at the real MoCapAct rollout directories (or a
     stand-in of them). The data's fingerprint is the clip files' names and sizes: linking other files

@@ -60,6 +60,15 @@ def state_from_observables(o: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
     return qpos, qvel, o["actuator_activation"]
 
 
+def expand_state(reduced: np.ndarray, root: int, idx: np.ndarray, size: int) -> np.ndarray:
+    """A model's qpos or qvel (last axis `size`) from the layout root-then-observable-joints (of one state
+    or of frames): `root` free-joint coordinates first, then one per joint, which goes to its address in `idx`."""
+    reduced = np.asarray(reduced, dtype=np.float64)
+    out = np.zeros((*reduced.shape[:-1], size))
+    out[..., :root], out[..., idx] = reduced[..., :root], reduced[..., root:]
+    return out
+
+
 def is_leg_or_spine(name: str) -> bool:
     return any(part in name for part in LEG_AND_SPINE_PARTS)
 
@@ -181,6 +190,14 @@ class Humanoid:
         return lo + (np.asarray(ctrl) + 1.0) * 0.5 * (hi - lo)
 
     # -- simulation ------------------------------------------------------------------------
+    def model_qpos(self, reduced: np.ndarray) -> np.ndarray:
+        """qpos from the free joint's 7 then the observable joints' 56 coordinates (`expand_state`)."""
+        return expand_state(reduced, 7, self.qpos_idx, self.model.nq)
+
+    def model_qvel(self, reduced: np.ndarray) -> np.ndarray:
+        """qvel from the free joint's 6 then the observable joints' 56 velocities (`expand_state`)."""
+        return expand_state(reduced, 6, self.dof_idx, self.model.nv)
+
     def new_data(self) -> mujoco.MjData:
         return mujoco.MjData(self.model)
 

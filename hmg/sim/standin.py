@@ -35,12 +35,14 @@ from tqdm.auto import tqdm
 
 from hmg.io import atomic_path
 from hmg.mocapact import h5
-from hmg.mocapact.dataset import clip_files
+from hmg.mocapact.dataset import clip_files, read_split
 from hmg.mocapact.layout import CONTROL_TIMESTEP, MOCAPACT_OBSERVABLES, PREFIX, REF_LOOKAHEAD, observable_indices
-from hmg.sim.humanoid import STATE_OBSERVABLES, state_from_observables
+from hmg.sim.clips import write_splits
+from hmg.sim.humanoid import STATE_OBSERVABLES, expand_state, state_from_observables
 
 log = logging.getLogger(__name__)
 SETS = ("small", "large")
+SPLITS = ("train", "val")
 MOCAP_FILE = "mocap.h5"
 START_MATCH = 1e-4  # rad: an episode's first row is its reference frame's pose up to float32
 
@@ -83,8 +85,8 @@ class Recorder:
     def _set(self, row: dict[str, np.ndarray], t: int) -> None:
         qpos, qvel, act = state_from_observables(row)
         d = self.physics.data
-        d.qpos[:7], d.qpos[self.qpos_idx] = qpos[:7], qpos[7:]
-        d.qvel[:6], d.qvel[self.dof_idx] = qvel[:6], qvel[6:]
+        d.qpos[:] = expand_state(qpos, 7, self.qpos_idx, len(d.qpos))
+        d.qvel[:] = expand_state(qvel, 6, self.dof_idx, len(d.qvel))
         d.act[:] = act
         d.time = t * CONTROL_TIMESTEP
         self.physics.forward()
@@ -156,11 +158,16 @@ def _norm_length(f: h5py.File, snippet: str, i: int, n_start: int) -> dict:
     return {"norm_episode_length": float(f[key][j])} if key in f else {}
 
 
+def copy_name(clip: str, k: int) -> str:
+    """The id of a clip's k-th copy (the 0th is the clip itself)."""
+    return clip if k == 0 else f"{clip}_copy{k}"
+
+
 def _write_clip(job: tuple[Path, Path, Path, int, int]) -> int:
     source, out_dir, mocap_file, copies, repeat = job
     snippets, n_start, n_rsi = _clip_episodes(source, mocap_file, repeat)
     for k in range(copies):
-        clip = source.stem if k == 0 else f"{source.stem}_copy{k}"
+        clip = copy_name(source.stem, k)
         renamed = {clip + name[len(source.stem) :]: eps for name, eps in snippets.items()}
         h5.write_clip_file(out_dir / f"{clip}.hdf5", renamed, MOCAPACT_OBSERVABLES, n_start, n_rsi)
     return copies
@@ -176,9 +183,8 @@ def write_standin(
     mocap_file = clips_dir / MOCAP_FILE
     if not mocap_file.is_file():
         raise FileNotFoundError(f"{mocap_file}: no mocap file of the clips, expected the embedded collection's")
-    source_key = (
-        (data_dir.parent / "DATA_FINGERPRINT").read_text() if (data_dir.parent / "DATA_FINGERPRINT").exists() else ""
-    )
+    source = data_dir.parent / "DATA_FINGERPRINT"
+    source_key = source.read_text() if source.exists() else ""
     stamp = out / "SOURCE_FINGERPRINT"
     if stamp.exists() and stamp.read_text() != source_key:  # the embedded data was rebuilt: start afresh
         shutil.rmtree(out)
@@ -188,24 +194,17 @@ def write_standin(
     for s in SETS:
         (out / s).mkdir(parents=True, exist_ok=True)
         for source in clip_files(data_dir / s):
-            last = source.stem if copies == 1 else f"{source.stem}_copy{copies - 1}"
-            if not (out / s / f"{last}.hdf5").is_file():
+            if not (out / s / f"{copy_name(source.stem, copies - 1)}.hdf5").is_file():
                 jobs.append((source, out / s, mocap_file, copies, repeat))
     with mp.get_context("fork").Pool(max(1, workers)) as pool:
         for _ in tqdm(pool.imap_unordered(_write_clip, jobs), total=len(jobs), desc="stand-in", disable=not progress):
             pass
     for s in SETS:
-        _write_splits(data_dir / s / "clip_splits", out / s / "clip_splits", copies)
+        train, val = (
+            [copy_name(c, k) for c in read_split(data_dir / s, split) for k in range(copies)] for split in SPLITS
+        )
+        write_splits(out / s / "clip_splits", train, val)
         h5.write_dataset_metrics(out / s)
     with atomic_path(out / MOCAP_FILE) as tmp:
         shutil.copyfile(mocap_file, tmp)
     return out
-
-
-def _write_splits(source: Path, target: Path, copies: int) -> None:
-    target.mkdir(parents=True, exist_ok=True)
-    for split in ("train", "val"):
-        clips = (source / f"{split}_clips.txt").read_text().split()
-        named = [c if k == 0 else f"{c}_copy{k}" for c in clips for k in range(copies)]
-        with atomic_path(target / f"{split}_clips.txt") as tmp:
-            Path(tmp).write_text("\n".join(named))

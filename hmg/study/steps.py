@@ -4,6 +4,7 @@ figures into the scale's figures directory."""
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
@@ -29,14 +30,14 @@ from hmg.config import (
 from hmg.evaluate import metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
-from hmg.evaluate.rollout import evaluate, mocap_reference, plan_release
+from hmg.evaluate.rollout import evaluate, plan_release
 from hmg.io import save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.learn.train import train
 from hmg.mocapact import h5
 from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_files, clip_frames, describe, read_split, summary
-from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES, REF_LOOKAHEAD
+from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES
 from hmg.paths import RunPaths, project_path
 from hmg.sim import collect
 from hmg.sim.clips import family_of
@@ -66,6 +67,14 @@ MODELS = {
 }
 MAIN = ("HMG", "MoCapAct-Large", "MoCapAct-Small")
 PRETRAIN = ModelSpec("pretrain", "large")
+
+
+@functools.lru_cache
+def _files_rollouts(data_dir: Path) -> int:
+    """S + R of a MoCapAct directory's first clip file, read once per directory (`Study.models` asks often)."""
+    first = clip_files(data_dir)[0]
+    with h5.open_clip(first) as f:
+        return sum(h5.rollout_counts(f, first))
 
 
 @dataclass(frozen=True)
@@ -115,7 +124,7 @@ class Study:
     def linked(self) -> bool:
         """Whether the data is linked MoCapAct data (or a stand-in of it): by data.mocapact_dir, or by
         `make data MOCAPACT=DIR`'s links."""
-        return bool(self.params.data.mocapact_dir) or self.paths.dataset("large").is_symlink()
+        return collect.is_linked(self.paths, self.params.data)
 
     def rollouts_of(self, spec: ModelSpec) -> int:
         """Rollouts per snippet of a model's training set."""
@@ -127,9 +136,7 @@ class Study:
         d = self.params.data
         if not self.linked:
             return 2 * (d.small_rollouts if name == "small" else d.large_rollouts)
-        first = clip_files(self.paths.dataset(name))[0]
-        with h5.open_clip(first) as f:
-            return sum(h5.rollout_counts(f, first))
+        return _files_rollouts(self.paths.dataset(name).resolve())
 
     def scaling_names(self, regime: str) -> list[str]:
         """The scaling curve's models of a regime, smallest set first."""
@@ -242,26 +249,26 @@ def release_expert_quality(study: Study) -> pd.DataFrame:
     return of the start- and random-start rollouts (`*_metrics`), where the files hold them."""
     data_dir = study.paths.dataset("large")
     rows = []
+    mean = lambda parts: float(np.concatenate(parts).mean()) if parts else float("nan")  # noqa: E731
     for split in ("train", "val"):
-        early, norms = [], {"start_metrics": [], "rsi_metrics": [], "returns": []}
+        early, lengths, returns = [], {"start_metrics": [], "rsi_metrics": []}, []
         for clip in read_split(data_dir, split):
             path = data_dir / f"{clip}.hdf5"
             with h5.open_clip(path) as f:
                 for snippet in h5.snippet_names(f, path):
                     early.append(h5.read(f, path, f"{snippet}/early_termination", (None,), "b", "(S+R,) bool"))
-                    for group in ("start_metrics", "rsi_metrics"):
-                        for key, into in (("norm_episode_lengths", group), ("norm_episode_returns", "returns")):
+                    for group, parts in lengths.items():
+                        for key, into in (("norm_episode_lengths", parts), ("norm_episode_returns", returns)):
                             if f"{snippet}/{group}/{key}" in f:
-                                norms[into].append(f[f"{snippet}/{group}/{key}"][()])
-        mean = lambda parts: float(np.concatenate(parts).mean()) if parts else float("nan")  # noqa: E731
+                                into.append(f[f"{snippet}/{group}/{key}"][()])
         rows.append(
             {
                 "split": split,
                 "episodes": int(sum(len(e) for e in early)),
                 "ended early": mean(early),
-                "norm. length, start-rollouts": mean(norms["start_metrics"]),
-                "norm. length, random-start": mean(norms["rsi_metrics"]),
-                "norm. return": mean(norms["returns"]),
+                "norm. length, start-rollouts": mean(lengths["start_metrics"]),
+                "norm. length, random-start": mean(lengths["rsi_metrics"]),
+                "norm. return": mean(returns),
             }
         )
     table = pd.DataFrame(rows)
@@ -411,7 +418,7 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
     jobs = [("expert", 0, None)] + [
         (n, s, study.run_dir(study.models[n], s)) for n in names for s in study.seeds_of(n, seeds)
     ]
-    out = {}
+    out, plans = {}, {}  # the plan on MoCapAct data: one for the expert, one shared by every model
     for name, seed, model in jobs:
         run = "expert" if model is None else model.name
         path = record_path(paths.evaluation, run, condition, cfg.seed)
@@ -422,6 +429,8 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
             "trained": None if model is None else json.loads((model / "record.json").read_text()),
         }
         if not (path.exists() and load_meta(path).get("config") == config):
+            if (model is None) not in plans:
+                plans[model is None] = study.release_episodes(clips, cfg, whole=model is None)
             records = evaluate(
                 model,
                 clips,
@@ -429,7 +438,7 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
                 cfg,
                 progress=progress,
                 desc=f"{name} s{seed} {condition}",
-                **study.release_episodes(clips, cfg, whole=model is None),
+                **plans[model is None],
             )
             if keep is not None:
                 records = [{k: v for k, v in r.items() if k not in RAGGED or k in keep} for r in records]
@@ -721,19 +730,6 @@ def qualitative_groups(study: Study) -> list[str]:
     return ["wave", "squat", "combo", "march", "turn", "walk"]
 
 
-def _ghost(study: Study, h: Humanoid, record: dict) -> np.ndarray | None:
-    """The reference pose at every step of a record: the expert's of our own clips, else the mocap file's."""
-    reference = reference_qpos(study.paths.clips, record)
-    mocap = study.params.data.mocap_file
-    if reference is not None or not mocap:
-        return reference
-    ref = mocap_reference(h, project_path(mocap), record["clip"])
-    frames = np.minimum(record["start"] + np.arange(len(record["qpos"])), len(ref.qpos) - 1 - REF_LOOKAHEAD)
-    qpos = np.zeros((len(frames), h.model.nq))
-    qpos[:, :7], qpos[:, h.qpos_idx] = ref.qpos[frames, :7], ref.qpos[frames, 7:]
-    return qpos
-
-
 def qualitative_figure(study: Study, records: dict, group: str, names, n_frames: int = 6, video_every: int = 2):
     """One behaviour of `group` (a family, or a clip), the same episode for each model (one row each), and an
     mp4 per model."""
@@ -748,12 +744,13 @@ def qualitative_figure(study: Study, records: dict, group: str, names, n_frames:
     key = common[0]
     h = Humanoid()
     renderer = Renderer(h, 320, 240)
+    mocap = study.params.data.mocap_file and project_path(study.params.data.mocap_file)  # the ghost's reference
     horizon = min(len(by_model[n][key]["qpos"]) for n in names)
     times = np.linspace(0, horizon - 1, n_frames).astype(int)
     fig, axes = plt.subplots(len(names), n_frames, figsize=(2.0 * n_frames, 1.7 * len(names)), squeeze=False)
     for row, name in enumerate(names):
         record = by_model[name][key]
-        reference = _ghost(study, h, record)
+        reference = reference_qpos(study.paths.clips, record, h, mocap)
         for col, t in enumerate(times):
             axes[row, col].imshow(
                 renderer.frame(record["qpos"][t], None if reference is None else reference[t], t < CONTEXT)
