@@ -135,9 +135,11 @@ lock:
 	/tmp/hmg-lock/bin/pip-compile --strip-extras --allow-unsafe --no-header \
 	    --output-file environment.lock requirements.in
 
-# Executed notebooks and evaluation records (training runs and data stay); clean-data: the data too.
+# Executed notebooks and evaluation records (training runs and data stay), and every temporary that a killed run
+# left anywhere under runs/ (a live run's are kept); clean-data: the data too.
 clean:
 	rm -rf $(RUNS)/notebooks $(RUNS)/evaluation
+	$(if $(wildcard $(PY)),$(PY) -c "from hmg.io import reclaim_temporaries; reclaim_temporaries('runs', recursive=True)")
 
 clean-data:
 	rm -rf $(RUNS)/clips $(RUNS)/data $(RUNS)/DATA_FINGERPRINT

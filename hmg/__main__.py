@@ -23,6 +23,7 @@ from hmg.config import (
     add_arguments,
     load_params,
 )
+from hmg.io import reclaim_temporaries
 from hmg.paths import RunPaths
 
 BAD_INPUT = 2
@@ -49,6 +50,13 @@ def _common(p: argparse.ArgumentParser, quiet: bool = True) -> None:
         p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _runs(params, args: argparse.Namespace) -> RunPaths:
+    """The runs tree of a verb that writes there, cleared first of what a killed run left in it."""
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    reclaim_temporaries(paths.root, recursive=True)
+    return paths
+
+
 def _overrides(args: argparse.Namespace, fields: list[str]) -> tuple[str, dict]:
     """The config fields given on the command line (those left at None come from the params file), and
     where they came from, for error messages."""
@@ -64,7 +72,7 @@ def data(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     params = load_params(args.scale)
-    paths = RunPaths.for_scale(params.scale, args.runs)
+    paths = _runs(params, args)
     mocapact_dir = args.mocapact_dir or params.data.mocapact_dir
     if mocapact_dir:
         collect.link_mocapact(mocapact_dir, paths)
@@ -85,7 +93,7 @@ def standin(args) -> int:
     params = load_params(args.scale)
     if params.data.mocapact_dir:
         raise ValueError(f"--scale {args.scale}: its data is linked MoCapAct data; a stand-in is made of embedded data")
-    paths = RunPaths.for_scale(params.scale, args.runs)
+    paths = _runs(params, args)
     if not (paths.data / ".done").is_file():
         raise FileNotFoundError(
             f"{paths.data}: no finished embedded collection, expected `make data SCALE={params.scale}`"
@@ -104,7 +112,7 @@ def locomotion(args) -> int:
     from hmg.sim.quality import expert_quality_table  # noqa: PLC0415
 
     params = load_params(args.scale)
-    paths = RunPaths.for_scale(params.scale, args.runs)
+    paths = _runs(params, args)
     if args.expert not in ("shipped", *STEPPING_EXPERTS):
         raise ValueError(f"--expert {args.expert!r}: expected shipped or one of {sorted(STEPPING_EXPERTS)}")
     if args.rollouts < 1:
@@ -147,7 +155,7 @@ def train(args) -> int:
     params = load_params(args.scale)
     source, given = _overrides(args, args.config_fields)
     cfg = params.train_config(args.regime, source, **given)
-    paths = RunPaths.for_scale(params.scale, args.runs)
+    paths = _runs(params, args)
     out = Path(args.out) if args.out else paths.models / cfg.name
     record = train_run(cfg, out, paths, progress=not args.quiet)
     if int(os.environ.get("RANK", 0)) == 0:
@@ -170,7 +178,7 @@ def evaluate(args) -> int:
             f"--protocol {protocol!r}: expected a name of letters, digits, _ . or - that is none of the "
             "study's protocols (train, val, push<N>, long), so the study never overwrites the record"
         )
-    paths = RunPaths.for_scale(params.scale, args.runs)
+    paths = _runs(params, args)
     data_dir = paths.dataset("large")
     names = read_split(data_dir, args.split)
     run, training_seed = "expert", None

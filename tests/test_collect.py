@@ -96,10 +96,11 @@ def test_same_seed_same_files_whatever_the_process_count_and_resume(collected, t
     # A killed run leaves a temporary file and misses a clip: the rerun fills in exactly that clip.
     victim = one.dataset("large") / "SYN_wave_000.hdf5"
     victim.unlink()
-    (one.dataset("large") / "SYN_wave_000.hdf5.tmp").write_bytes(b"half-written")
+    half = one.dataset("large") / "SYN_wave_000.hdf5.tmp-999999999"  # no process has that id
+    half.write_bytes(b"half-written")
     kept = (one.dataset("large") / "SYN_stand_000.hdf5").stat().st_mtime_ns
     collect.collect(DataConfig(**{**CFG.__dict__, "workers": 1}), one, progress=False)
-    assert (one.dataset("large") / "SYN_stand_000.hdf5").stat().st_mtime_ns == kept
+    assert (one.dataset("large") / "SYN_stand_000.hdf5").stat().st_mtime_ns == kept and not half.exists()
     for k, v in h5_contents(one.dataset("large")).items():
         np.testing.assert_array_equal(v, reference[k], err_msg=k)
 

@@ -19,6 +19,7 @@ RANK = {
     "hmg.io": 0,
     "hmg.paths": 0,
     "hmg.seeding": 0,
+    "hmg.processes": 0,
     "hmg.config": 1,
     "hmg.mocapact": 2,
     "hmg.sim": 3,

@@ -101,6 +101,7 @@ def test_killed_run_resumes_to_the_same_weights(tiny_runs, tmp_path):
     assert_same_weights(weights(tmp_path / "whole" / "last.pt"), final["model"])
     steps = [line["step"] for line in read_jsonl(killed / "log.jsonl")]
     assert steps == list(range(5, 401, 5))  # the log reads as one run
+    assert not list(killed.glob("*.tmp-*"))  # and the killed process's temporaries are gone
 
 
 @pytest.mark.skipif(

@@ -40,7 +40,9 @@ def save_records(records: list[dict], path: str | os.PathLike, meta: dict, confi
     for i, (k, v) in enumerate(meta.items()):
         table.insert(i, k, v)
     table["seconds"] = table["length"] * CONTROL_TIMESTEP
-    with atomic_path(path, keep_suffix=True) as tmp:
+    with atomic_path(path.with_suffix(".csv")) as tmp:
+        table.to_csv(tmp, index=False)
+    with atomic_path(path, keep_suffix=True) as tmp:  # last: the record is complete once its NPZ exists
         np.savez(
             tmp,
             offsets=np.r_[0, np.cumsum(rows)],
@@ -48,8 +50,6 @@ def save_records(records: list[dict], path: str | os.PathLike, meta: dict, confi
             table=table.to_json(),
             **arrays,
         )
-    with atomic_path(path.with_suffix(".csv")) as tmp:
-        table.to_csv(tmp, index=False)
     return path
 
 

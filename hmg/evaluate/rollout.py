@@ -35,6 +35,7 @@ from hmg.mocapact.dataset import describe
 from hmg.mocapact.h5 import DataError
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP, REF_LOOKAHEAD, TERMINATION_ERROR
 from hmg.paths import expert_reference, project_path
+from hmg.processes import die_with_parent
 from hmg.seeding import stream
 from hmg.sim import tracking
 from hmg.sim.balance import Statics
@@ -406,6 +407,6 @@ def evaluate(
         cfg.dropout,
         mocap_file and str(mocap_file),
     )
-    with mp.get_context("fork").Pool(max(1, cfg.workers), initializer=start_worker, initargs=init) as pool:
+    with mp.get_context("fork").Pool(max(1, cfg.workers), **die_with_parent(start_worker, init)) as pool:
         batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc=desc, unit="batch", disable=not progress))
     return [r for batch in batches for r in batch]

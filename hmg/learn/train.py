@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from hmg.config import TrainConfig
-from hmg.io import read_jsonl, write_json, write_text
+from hmg.io import read_jsonl, reclaim_temporaries, write_json, write_text
 from hmg.learn.checkpoint import (
     TrainingError,
     load_checkpoint,
@@ -178,6 +178,8 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     if world.device.type == "cpu":
         torch.use_deterministic_algorithms(True)
     out = Path(out)
+    if world.main:  # the run owns its directory: what a killed run of it left goes first
+        reclaim_temporaries(out)
     data_dir = Path(cfg.data) if Path(cfg.data).is_dir() else paths.dataset(cfg.data)
     if not data_dir.is_dir():
         raise DataError(
@@ -434,9 +436,12 @@ def _with_config(model: GPT, config) -> GPT:
 
 
 def _truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past the step we resume from, so the log reads as one uninterrupted run."""
+    """Drop log lines past the step we resume from, so the log reads as one uninterrupted run, and a last
+    line that a kill cut short (the log is appended to, a line at a time)."""
     if path.exists():
-        write_text(path, "".join(json.dumps(line) + "\n" for line in read_jsonl(path) if line["step"] <= step))
+        whole = path.read_text().splitlines(keepends=True)
+        lines = [json.loads(line) for line in whole if line.endswith("\n") and line.strip()]
+        write_text(path, "".join(json.dumps(line) + "\n" for line in lines if line["step"] <= step))
 
 
 def _wall(log_path: Path) -> float:

@@ -34,10 +34,12 @@ from typing import Iterable, Iterator
 import numpy as np
 from tqdm import tqdm
 
+from hmg.io import reclaim_temporaries, temporary_sibling
 from hmg.mocapact import h5
 from hmg.mocapact.dataset import clip_files, describe, describe_clip
 from hmg.mocapact.h5 import METRICS_FILE, DataError
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, GPT_OBSERVABLES, OBS_DIM
+from hmg.processes import die_with_parent
 
 CACHE_FORMAT = 2  # 2: fractions counted over S+R
 FLOAT32 = np.dtype(np.float32)
@@ -174,6 +176,7 @@ def build_cache(
         raise ValueError(f"workers: {workers}, expected >= 1")
     t0 = time.perf_counter()
     data_dir, cache_dir = Path(data_dir), Path(cache_dir)
+    reclaim_temporaries(cache_dir)  # a killed build's, even where another build finished the cache
     infos = describe(data_dir, clips, check_episodes=False)
     clips = [c.clip_id for c in infos]
     key = _cache_key(data_dir, clips, fraction)
@@ -192,77 +195,77 @@ def build_cache(
     if made is not None:
         made.extend(created)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = cache_dir / f".tmp-windows-{key}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
     try:
-        obs_start = _preallocate(tmp / "obs.npy", int(length.sum() + len(length)), OBS_DIM)
-        act_start = _preallocate(tmp / "mean_actions.npy", int(length.sum()), ACT_DIM)
-        bounds = np.searchsorted(snippet_clip[episode_snippet], np.arange(len(infos) + 1))  # episodes by clip
-        local = episode_snippet - np.searchsorted(snippet_clip, snippet_clip)[episode_snippet]  # snippet in clip
-        tasks = [
-            _ClipTask(
-                c.path,
-                tmp / "obs.npy",
-                tmp / "mean_actions.npy",
-                obs_start,
-                act_start,
-                tuple(s.name for s in c.snippets),
-                *(a[lo:hi] for a in (local, episode_number, length, obs_offset, act_offset)),
+        with temporary_sibling(final) as tmp:  # a dead build's temporary is reclaimed first
+            tmp.mkdir()
+            obs_start = _preallocate(tmp / "obs.npy", int(length.sum() + len(length)), OBS_DIM)
+            act_start = _preallocate(tmp / "mean_actions.npy", int(length.sum()), ACT_DIM)
+            bounds = np.searchsorted(snippet_clip[episode_snippet], np.arange(len(infos) + 1))  # episodes by clip
+            local = episode_snippet - np.searchsorted(snippet_clip, snippet_clip)[episode_snippet]  # snippet in clip
+            tasks = [
+                _ClipTask(
+                    c.path,
+                    tmp / "obs.npy",
+                    tmp / "mean_actions.npy",
+                    obs_start,
+                    act_start,
+                    tuple(s.name for s in c.snippets),
+                    *(a[lo:hi] for a in (local, episode_number, length, obs_offset, act_offset)),
+                )
+                for c, lo, hi in zip(infos, bounds, bounds[1:])
+            ]
+            workers = min(workers, len(tasks))
+            with ExitStack() as stack:  # in clip order, so the first bad file is the one reported
+                if workers == 1:
+                    copied = map(_copy_clip, tasks)
+                else:  # leaving the block on an error stops every worker
+                    copied = stack.enter_context(mp.get_context("fork").Pool(workers, **die_with_parent())).imap(
+                        _copy_clip, tasks
+                    )
+                input_bytes = sum(
+                    tqdm(copied, total=len(tasks), desc="window cache", unit="clip", disable=not progress)
+                )
+            _write_npz(
+                tmp / "index.npz",
+                {
+                    "episode_obs_offset": _whole(obs_offset),
+                    "episode_act_offset": _whole(act_offset),
+                    "episode_length": _whole(length),
+                    "episode_snippet": _whole(episode_snippet),
+                    "episode_number": _whole(episode_number),
+                    "snippet_clip": _whole(snippet_clip),
+                    "snippet_weight": _whole(np.array([s.upsampling_weight for s in snippets], dtype=np.int64)),
+                    "window_episode": (np.int32, int(windows.sum()), _window_chunks(windows, starts=False)),
+                    "window_start": (np.int32, int(windows.sum()), _window_chunks(windows, starts=True)),
+                },
             )
-            for c, lo, hi in zip(infos, bounds, bounds[1:])
-        ]
-        workers = min(workers, len(tasks))
-        with ExitStack() as stack:  # in clip order, so the first bad file is the one reported
-            if workers == 1:
-                copied = map(_copy_clip, tasks)
-            else:  # leaving the block on an error stops every worker
-                copied = stack.enter_context(mp.get_context("fork").Pool(workers)).imap(_copy_clip, tasks)
-            input_bytes = sum(tqdm(copied, total=len(tasks), desc="window cache", unit="clip", disable=not progress))
-        _write_npz(
-            tmp / "index.npz",
-            {
-                "episode_obs_offset": _whole(obs_offset),
-                "episode_act_offset": _whole(act_offset),
-                "episode_length": _whole(length),
-                "episode_snippet": _whole(episode_snippet),
-                "episode_number": _whole(episode_number),
-                "snippet_clip": _whole(snippet_clip),
-                "snippet_weight": _whole(np.array([s.upsampling_weight for s in snippets], dtype=np.int64)),
-                "window_episode": (np.int32, int(windows.sum()), _window_chunks(windows, starts=False)),
-                "window_start": (np.int32, int(windows.sum()), _window_chunks(windows, starts=True)),
-            },
-        )
-        seconds = time.perf_counter() - t0
-        meta = {
-            "key": key,
-            "format": CACHE_FORMAT,
-            "data_dir": str(data_dir.resolve()),
-            "fraction": fraction,
-            "clips": clips,
-            "snippets": [s.name for s in snippets],
-            "episodes": len(length),
-            "obs_rows": int(length.sum() + len(length)),
-            "windows": int(windows.sum()),
-            "input_bytes": int(input_bytes),
-            "seconds": round(seconds, 3),
-            "workers": workers,
-        }
-        (tmp / "meta.json").write_text(json.dumps(meta))
-        try:
-            tmp.rename(final)
-        except OSError:  # built concurrently, or a stale incomplete directory: keep a complete one
-            if not (final / "meta.json").is_file():
-                shutil.rmtree(final, ignore_errors=True)
+            seconds = time.perf_counter() - t0
+            meta = {
+                "key": key,
+                "format": CACHE_FORMAT,
+                "data_dir": str(data_dir.resolve()),
+                "fraction": fraction,
+                "clips": clips,
+                "snippets": [s.name for s in snippets],
+                "episodes": len(length),
+                "obs_rows": int(length.sum() + len(length)),
+                "windows": int(windows.sum()),
+                "input_bytes": int(input_bytes),
+                "seconds": round(seconds, 3),
+                "workers": workers,
+            }
+            (tmp / "meta.json").write_text(json.dumps(meta))
+            try:
                 tmp.rename(final)
-        if made is not None:
-            made.append(final)
+            except OSError:  # built concurrently, or a stale incomplete directory: keep a complete one
+                if not (final / "meta.json").is_file():
+                    shutil.rmtree(final, ignore_errors=True)
+                    tmp.rename(final)
+            if made is not None:
+                made.append(final)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
         remove_made(created)  # a failed first build leaves nothing behind
         raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     gb = input_bytes / 1e9
     log.info(
         f"window cache: {_figure(gb)} GB of HDF5 in {_figure(seconds)} s ({_figure(gb / max(seconds, 1e-9))} GB/s, "

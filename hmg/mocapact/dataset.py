@@ -18,6 +18,7 @@ import numpy as np
 from hmg.mocapact import h5
 from hmg.mocapact.h5 import DataError
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, OBS_DIM, SNIPPET_MAX
+from hmg.processes import die_with_parent
 
 UPSAMPLING_MULTIPLIER = 10  # MoCapAct's clip-length up-sampling: int(SNIPPET_MAX / length x 10)
 
@@ -115,7 +116,7 @@ def inspect_directory(data_dir: str | Path, values: bool = True, workers: int = 
     if workers <= 1 or len(paths) <= 1:
         infos = list(map(describe_one, paths))
     else:
-        with mp.get_context("fork").Pool(min(workers, len(paths))) as pool:
+        with mp.get_context("fork").Pool(min(workers, len(paths)), **die_with_parent()) as pool:
             infos = list(pool.imap(describe_one, paths))
     lengths = [T for c in infos for s in c.snippets for T in s.lengths]
     return infos, (sum(lengths) * (OBS_DIM + ACT_DIM) + len(lengths) * OBS_DIM) if values else 0

@@ -35,6 +35,7 @@ from hmg.mocapact.dataset import clip_files
 from hmg.mocapact.h5 import write_clip_file, write_dataset_metrics
 from hmg.mocapact.layout import EMBEDDED_OBSERVABLES, REF_LOOKAHEAD
 from hmg.paths import ROOT, RunPaths, expert_reference, project_path
+from hmg.processes import die_with_parent
 from hmg.seeding import stream
 from hmg.sim import clips, tracking
 from hmg.sim.balance import Statics
@@ -115,7 +116,7 @@ def _pool(workers: int, clips_dir: Path):
     unset = [var for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS") if var not in os.environ]
     os.environ.update(dict.fromkeys(unset, "1"))
     try:
-        return mp.get_context("spawn").Pool(max(1, workers), initializer=_init_worker, initargs=(standing,))
+        return mp.get_context("spawn").Pool(max(1, workers), **die_with_parent(_init_worker, (standing,)))
     finally:
         for var in unset:
             del os.environ[var]

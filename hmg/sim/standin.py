@@ -33,10 +33,11 @@ from dm_control.locomotion.tasks.reference_pose import tracking, types, utils
 from dm_control.locomotion.walkers import cmu_humanoid
 from tqdm.auto import tqdm
 
-from hmg.io import atomic_path
+from hmg.io import atomic_path, reclaim_temporaries, write_text
 from hmg.mocapact import h5
 from hmg.mocapact.dataset import clip_files, read_split
 from hmg.mocapact.layout import CONTROL_TIMESTEP, MOCAPACT_OBSERVABLES, PREFIX, REF_LOOKAHEAD, observable_indices
+from hmg.processes import die_with_parent
 from hmg.sim.clips import write_splits
 from hmg.sim.humanoid import STATE_OBSERVABLES, expand_state, state_from_observables
 
@@ -189,14 +190,15 @@ def write_standin(
     if stamp.exists() and stamp.read_text() != source_key:  # the embedded data was rebuilt: start afresh
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(source_key)
+    reclaim_temporaries(out, recursive=True)
+    write_text(stamp, source_key)
     jobs = []
     for s in SETS:
         (out / s).mkdir(parents=True, exist_ok=True)
         for source in clip_files(data_dir / s):
             if not (out / s / f"{copy_name(source.stem, copies - 1)}.hdf5").is_file():
                 jobs.append((source, out / s, mocap_file, copies, repeat))
-    with mp.get_context("fork").Pool(max(1, workers)) as pool:
+    with mp.get_context("fork").Pool(max(1, workers), **die_with_parent()) as pool:
         for _ in tqdm(pool.imap_unordered(_write_clip, jobs), total=len(jobs), desc="stand-in", disable=not progress):
             pass
     for s in SETS:

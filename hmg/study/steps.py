@@ -31,7 +31,7 @@ from hmg.evaluate import metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.render import Renderer, reference_qpos, save_video
 from hmg.evaluate.rollout import evaluate, plan_release
-from hmg.io import save_figure, save_table
+from hmg.io import reclaim_temporaries, save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.learn.train import train
 from hmg.mocapact import h5
@@ -39,6 +39,7 @@ from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_files, clip_frames, describe, read_split, summary
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, GPT_OBSERVABLES
 from hmg.paths import RunPaths, project_path
+from hmg.processes import die_with_parent
 from hmg.sim import collect
 from hmg.sim.clips import family_of
 from hmg.sim.expert import build_standing
@@ -189,7 +190,9 @@ def open_study(scale: str, runs: str | None = None) -> Study:
     if runs is not None and not isinstance(runs, (str, Path)):
         raise ValueError(f"runs: {runs!r}, expected a directory (None: runs/)")
     params = load_params(scale)
-    return Study(params, RunPaths.for_scale(params.scale, runs))
+    paths = RunPaths.for_scale(params.scale, runs)
+    reclaim_temporaries(paths.root, recursive=True)  # what a killed run left, before anything reads the tree
+    return Study(params, paths)
 
 
 # -- 01 data --------------------------------------------------------------------------------------------
@@ -344,7 +347,7 @@ def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: boo
     if jobs <= 1:
         return [fn(*args) for args in tqdm(arg_tuples, desc=desc, disable=not progress)]
     # spawn, not fork: a forked child would inherit the parent's torch thread pool
-    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), **die_with_parent()) as pool:
         futures = [pool.submit(fn, *args) for args in arg_tuples]
         return [f.result() for f in tqdm(futures, desc=desc, disable=not progress)]
 
