@@ -19,10 +19,13 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import platform
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
+from typing import Iterator
 
 import h5py
 import mujoco
@@ -106,20 +109,51 @@ def collect_set(h: Humanoid, tracked: Tracked, n_rollouts: int, noise: float, se
 _worker: dict = {}
 
 
-def _pool(workers: int, clips_dir: Path):
-    """Worker processes sharing the standing equilibrium (cached in `clips_dir`), started fresh
-    with single-threaded BLAS: the stepping expert's Riccati solves run 3x slower when two
-    processes' BLAS threads share two cores. The variables are set only while the workers start
-    (they read them at import), not for the rest of this process."""
-    clips_dir.mkdir(parents=True, exist_ok=True)
-    standing = build_standing(Humanoid(), cache_dir=clips_dir)
-    unset = [var for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS") if var not in os.environ]
-    os.environ.update(dict.fromkeys(unset, "1"))
+# The numerics that make the data the same on every x86-64 machine (docs/expert.md, "Across machines"): left
+# alone, OpenBLAS picks its kernels by the processor and numpy its float64 ufunc loops by the vector units, and
+# a different last bit in the standing equilibrium or in the IK grows into other rollouts. Haswell's kernels
+# run on every x86-64 processor with AVX2 and FMA; numpy's AVX2 loops likewise.
+PORTABLE_NUMERICS = (
+    {"OPENBLAS_CORETYPE": "Haswell", "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR"}
+    if platform.machine().lower() in ("x86_64", "amd64")
+    else {}
+)
+# BLAS threads: one per clip worker (two processes' BLAS threads on two cores made the stepping expert's Riccati
+# solves 3x slower); two for the standing gain, as it was computed when the committed study was built (the
+# thread count changes its last bits; any fixed count would do, this one keeps the committed data).
+WORKER_THREADS, STANDING_THREADS = 1, 2
+
+
+@contextmanager
+def _portable(threads: int) -> Iterator[None]:
+    """The environment that processes started inside the block read at import: `PORTABLE_NUMERICS` and
+    `threads` BLAS threads; this process's own environment is restored afterwards."""
+    pinned = {**PORTABLE_NUMERICS, "OMP_NUM_THREADS": str(threads), "OPENBLAS_NUM_THREADS": str(threads)}
+    before = {var: os.environ.get(var) for var in pinned}
+    os.environ.update(pinned)
     try:
-        return mp.get_context("spawn").Pool(max(1, workers), **die_with_parent(_init_worker, (standing,)))
+        yield
     finally:
-        for var in unset:
-            del os.environ[var]
+        for var, value in before.items():
+            if value is None:
+                del os.environ[var]
+            else:
+                os.environ[var] = value
+
+
+def _pool(workers: int, clips_dir: Path):
+    """Worker processes sharing the standing equilibrium (cached in `clips_dir`), started fresh under the
+    portable numerics, as is the one process that builds the standing: whatever this process has loaded,
+    the data does not depend on the machine."""
+    clips_dir.mkdir(parents=True, exist_ok=True)
+    with _portable(STANDING_THREADS), mp.get_context("spawn").Pool(1, **die_with_parent()) as one:
+        standing = one.apply(_standing, (clips_dir,))
+    with _portable(WORKER_THREADS):
+        return mp.get_context("spawn").Pool(max(1, workers), **die_with_parent(_init_worker, (standing,)))
+
+
+def _standing(clips_dir: Path) -> Standing:
+    return build_standing(Humanoid(), cache_dir=clips_dir)
 
 
 def _init_worker(standing: Standing) -> None:
