@@ -16,6 +16,7 @@ export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
 .PHONY: all help env test data standin locomotion pretrain models ablation durability metrics qualitative figures calibrate lab \
+        verify divergence \
         bench bench-stream gpu-check lock clean clean-data
 .DELETE_ON_ERROR:
 
@@ -23,7 +24,8 @@ all: figures
 
 help:
 	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | metrics | qualitative |"
-	@echo "     figures (all of the study) | calibrate (the recipe sweep) | lab (JupyterLab) | bench | lock |"
+	@echo "     figures (all of the study) | calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
+	@echo "     committed figures) | divergence | lab (JupyterLab) | bench | lock |"
 	@echo "     bench-stream DIRS=\"DIR ...\" [WORKERS=\"1 2 4\"] [STREAM_TMP=DIR] (window-cache build GB/s and peak RSS) |"
 	@echo "     clean | clean-data | gpu-check (the paper-scale GPT on one GPU: make gpu-check [PY=python3] [GPU_ARGS=...])"
 	@echo "variables: SCALE=smoke|default|rehearsal|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
@@ -68,8 +70,8 @@ NB_DIR    := $(RUNS)/notebooks
 NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_metrics 07_qualitative
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200
 NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
-# The notebooks run on every module but the benchmarks and the recipe sweep.
-NB_SRC    := $(filter-out hmg/bench/% hmg/study/calibrate.py,$(wildcard hmg/*.py hmg/*/*.py))
+# The notebooks run on every module but the benchmarks, the recipe sweep and the rerun check.
+NB_SRC    := $(filter-out hmg/bench/% hmg/study/calibrate.py hmg/study/verify.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
 	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@ \
@@ -102,6 +104,16 @@ locomotion: $(ENV)
 # The sweep that chose the scale's training recipe and its budget N (figures/calibration*.*; finished runs are reused).
 calibrate: $(RUNS)/data/.done
 	$(PY) -m hmg calibrate --scale $(SCALE)
+
+# Did a rerun reproduce the study? The scale's figures against the committed ones (the default scale: git HEAD) or
+# REFERENCE=DIR: verdicts, intervals, byte-identical files, and where the data of the two machines parts. It exits
+# non-zero when a verdict differs.
+verify: $(ENV)
+	$(PY) -m hmg verify --scale $(SCALE) $(if $(REFERENCE),--reference $(REFERENCE))
+
+# How far a last-bit difference in the state travels in the expert's rollouts (figures/divergence.*).
+divergence: $(RUNS)/data/.done
+	$(PY) -m hmg divergence --scale $(SCALE)
 
 # JupyterLab on the notebooks (the same kernel and package).
 lab: $(ENV)

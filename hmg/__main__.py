@@ -223,6 +223,51 @@ def calibrate(args) -> int:
     return 0
 
 
+def verify(args) -> int:
+    from hmg.study.verify import Reference, summary  # noqa: PLC0415
+    from hmg.study.verify import verify as compare  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    committed = RunPaths.for_scale(params.scale, args.runs).figures
+    figures = Path(args.figures) if args.figures else committed
+    spec = args.reference or ("git:HEAD" if params.scale == "default" else None)
+    if spec is None:
+        raise ValueError(
+            f"--scale {args.scale}: its figures are not committed; give --reference DIR "
+            "(tests/fixtures/smoke_figures holds a smoke run's)"
+        )
+    result = compare(figures, Reference(spec, committed))
+    print(summary(result))
+    return 0 if result.same_verdicts else 1
+
+
+def divergence(args) -> int:
+    from hmg.bench.divergence import THRESHOLDS, divergence_table  # noqa: PLC0415
+    from hmg.io import save_table  # noqa: PLC0415
+    from hmg.mocapact.dataset import read_split  # noqa: PLC0415
+    from hmg.sim.clips import family_of  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    if args.seconds <= 0:
+        raise ValueError(f"--seconds {args.seconds}: expected > 0")
+    clips = args.clips
+    if not clips:  # the first training behaviour of each family
+        names = read_split(paths.dataset("large"), "train")
+        clips = [next(c for c in names if family_of(c) == f) for f in dict.fromkeys(map(family_of, names))]
+    table = divergence_table(paths, clips, args.seconds, (0.0, params.data.noise), params.data.seed)
+    caption = (
+        f"How far a small difference travels (scale `{params.scale}`): the expert's rollout from each clip's first "
+        "reference state beside the same rollout with one joint angle nudged (one ULP, or 1e-6 rad) and the same "
+        "execution noise; "
+        f"when the largest joint-angle difference first exceeds {', '.join(f'{x:g}' for x in THRESHOLDS)} rad, and "
+        f"when each falls (empty: it stands for {args.seconds:g} s). `python -m hmg divergence`."
+    )
+    save_table(table, paths.figures, "divergence", caption)
+    print(table.to_string(index=False))
+    return 0
+
+
 def model(args) -> int:
     from hmg.learn.model import GPT, preset  # noqa: PLC0415
 
@@ -377,6 +422,19 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(config_fields=add_arguments(p, RolloutConfig))
     p = verb(calibrate, "the sweep that chose the scale's training recipe (make calibrate)")
     _common(p)
+    p = verb(verify, "compare regenerated figures with the committed ones: verdicts, intervals, files (make verify)")
+    _common(p, quiet=False)
+    p.add_argument("--figures", default=None, help="the figures to check (default: the scale's figures directory)")
+    p.add_argument(
+        "--reference",
+        default=None,
+        help="a directory of figures, or git:REV for the figures committed at REV (default for the default scale: "
+        "git:HEAD)",
+    )
+    p = verb(divergence, "how far a small difference in the state travels in the expert's rollouts (make divergence)")
+    _common(p, quiet=False)
+    p.add_argument("--clips", nargs="+", default=None, help="clips (default: the first training clip of each family)")
+    p.add_argument("--seconds", type=float, default=30.0, help="length of each pair of rollouts (default: 30)")
     p = verb(model, "print a GPT preset's parameter count")
     p.add_argument("--preset", default="micro", help="nano, micro, mini or paper (default: micro)")
     p.add_argument("--head", default="action", help="observation or action (default: action)")

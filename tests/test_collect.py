@@ -1,6 +1,7 @@
 """A tiny real collection through the real entry point: layout, labels, determinism, resume."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -103,6 +104,29 @@ def test_same_seed_same_files_whatever_the_process_count_and_resume(collected, t
     assert (one.dataset("large") / "SYN_stand_000.hdf5").stat().st_mtime_ns == kept and not half.exists()
     for k, v in h5_contents(one.dataset("large")).items():
         np.testing.assert_array_equal(v, reference[k], err_msg=k)
+
+
+def test_the_data_does_not_depend_on_the_callers_numerics(collected, tmp_path):
+    """The collection's processes run under fixed numerics (hmg.sim.collect.PORTABLE_NUMERICS), so a caller with
+    other BLAS kernels, vector loops and threads (as another machine would have) writes the same files."""
+    paths, _ = collected
+    other = RunPaths("smoke", tmp_path / "smoke")
+    script = (
+        "import sys; from pathlib import Path; from hmg.config import DataConfig; from hmg.paths import RunPaths; "
+        "from hmg.sim import collect; "
+        f"collect.collect(DataConfig(**{dict(TINY)!r}), RunPaths('smoke', Path(sys.argv[1])), progress=False)"
+    )
+    env = {
+        **os.environ,
+        "OPENBLAS_CORETYPE": "Sandybridge",
+        "NPY_DISABLE_CPU_FEATURES": "",
+        "OPENBLAS_NUM_THREADS": "3",
+    }
+    subprocess.run([sys.executable, "-c", script, str(other.root)], check=True, env=env, capture_output=True)
+    reference, ours = h5_contents(paths.dataset("large")), h5_contents(other.dataset("large"))
+    assert reference.keys() == ours.keys()
+    for k in reference:
+        np.testing.assert_array_equal(reference[k], ours[k], err_msg=k)
 
 
 def test_changed_parameters_rebuild(collected, tmp_path):

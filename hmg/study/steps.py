@@ -46,6 +46,7 @@ from hmg.sim.expert import build_standing
 from hmg.sim.humanoid import Humanoid
 from hmg.sim.quality import expert_quality_table
 from hmg.study import plots
+from hmg.study.fingerprint import training_fingerprint, write_fingerprint
 
 
 # The paper's models and ours: name -> how it is trained (hmg.learn.train's regime, data, fraction, context).
@@ -210,6 +211,7 @@ def build_data(study: Study, progress: bool = True) -> pd.DataFrame:
         )
     else:
         expert_quality_table(collect.collect(params.data, paths, progress), paths.figures, params)
+        write_fingerprint(paths, paths.figures)  # where another machine's rerun parts from this one
     paper = {"small": 51_780, "large": 517_800}  # MoCapAct: 20 / 200 rollouts x 2589 snippets
     rows = []
     for name in ("small", "large"):
@@ -354,10 +356,11 @@ def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: boo
 
 def models_table(study: Study, names, seeds=None, table_name: str = "models") -> pd.DataFrame:
     """The "Models used for evaluation" table (`<table_name>.*`), from the runs' own configurations and records."""
-    rows = []
+    rows, runs = [], {}
     for name, spec in [("pretrain", PRETRAIN), *((n, study.models[n]) for n in names)]:
         for seed in (0,) if name == "pretrain" else study.seeds_of(name, seeds):
             d = study.run_dir(spec, seed)
+            runs[d.name] = d
             config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
             train_config = config["train"]
             rows.append(
@@ -392,6 +395,12 @@ def models_table(study: Study, names, seeds=None, table_name: str = "models") ->
         table_name,
         f"Models used for evaluation, scale `{study.scale}`. {rule}The paper: 57 M parameters, N = 2 M steps of "
         "batch 256 (52 h of pretraining) and 400 K of fine-tuning (12 h) on GPUs.",
+    )
+    save_table(
+        training_fingerprint(runs),
+        study.figures,
+        f"{table_name}_fingerprint",
+        "Each run's training loss at log-spaced logged steps: where another machine's training parts from this one.",
     )
     return table
 
