@@ -217,7 +217,7 @@ def evaluate(args) -> int:
 
 def calibrate(args) -> int:
     from hmg.study.calibrate import calibrate as sweep  # noqa: PLC0415
-    from hmg.study.steps import open_study  # noqa: PLC0415
+    from hmg.study.study import open_study  # noqa: PLC0415
 
     print(sweep(open_study(args.scale, args.runs), progress=not args.quiet).to_string(index=False))
     return 0

@@ -97,8 +97,8 @@ def test_no_import_cycle():
 
 def test_the_checker_sees_an_upward_edge_and_a_cycle():
     assert stage("hmg.mocapact.cache") == "hmg.mocapact" and stage("hmg.mocapact.layout") == "hmg.mocapact.layout"
-    assert RANK[stage("hmg.study.steps")] > RANK[stage("hmg.sim.collect")]
-    assert "hmg.sim.collect" in GRAPH["hmg.study.steps"] and "hmg.learn.train" in GRAPH["hmg.study.steps"]
+    assert RANK[stage("hmg.study.data")] > RANK[stage("hmg.sim.collect")]
+    assert "hmg.sim.collect" in GRAPH["hmg.study.data"] and "hmg.learn.train" in GRAPH["hmg.study.training"]
 
 
 def verbs():

@@ -153,7 +153,8 @@ def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
     assert {
         "notebooks/%.ipynb",
         "params/default.yaml",
-        "hmg/study/steps.py",
+        "hmg/study/study.py",
+        "hmg/study/evaluation.py",
         "hmg/evaluate/rollout.py",
         "hmg/sim/collect.py",
         "hmg/config.py",

@@ -22,7 +22,8 @@ from hmg.sim import collect, standin, tracking
 from hmg.sim.balance import Statics
 from hmg.sim.expert import build_standing
 from hmg.sim.humanoid import Humanoid
-from hmg.study.steps import ModelSpec, Study, build_data
+from hmg.study.data import build_data
+from hmg.study.study import ModelSpec, Study
 from tests.test_experts import write_expert
 
 COLUMNS = observable_indices(MOCAPACT_OBSERVABLES)

@@ -1,41 +1,30 @@
-"""The study: the steps the notebooks call (`steps`), REPORT.md (`report`), the recipe sweep
-(`calibrate`) and the figures (`plots`).
+"""The study: the steps the notebooks call, one module per step (`data`, `training`, `evaluation`, `gains`,
+`qualitative`, over the `study` they all take), REPORT.md (`report`), the recipe sweep (`calibrate`), a rerun's
+check against the committed figures (`verify`, with the data's `fingerprint`) and the figures (`plots`).
 
     from hmg import study
     s = study.open_study("default")
     study.build_data(s)
 """
 
-from hmg.study.parameters import check_parameters
-from hmg.study.report import write_report
-from hmg.study.scaling import data_worth, scaling_names, scaling_table
-from hmg.study.steps import (
-    MAIN,
-    MODELS,
-    PRETRAIN,
-    ModelSpec,
-    Study,
-    build_data,
+from hmg.study.data import build_data, humanoid_picture, observables_table
+from hmg.study.evaluation import (
     continuation_table,
     dataset_size_figure,
     episode_length_tables,
     evaluate_models,
     evaluate_stress,
-    feedback_gains,
-    humanoid_picture,
-    learning_curves_figure,
-    models_table,
-    observables_table,
-    open_study,
     pooled,
     prediction_scores_table,
-    pretraining_curve,
-    qualitative_figure,
-    qualitative_groups,
     stress_figures,
-    train_model,
-    train_models,
 )
+from hmg.study.gains import feedback_gains
+from hmg.study.parameters import check_parameters
+from hmg.study.qualitative import qualitative_figure, qualitative_groups
+from hmg.study.report import write_report
+from hmg.study.scaling import data_worth, scaling_names, scaling_table
+from hmg.study.study import MAIN, MODELS, PRETRAIN, ModelSpec, Study, open_study
+from hmg.study.training import learning_curves_figure, models_table, pretraining_curve, train_model, train_models
 
 __all__ = [
     "MAIN",

@@ -32,7 +32,8 @@ from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.train import train
 from hmg.mocapact.layout import CONTROL_TIMESTEP
-from hmg.study.steps import PRETRAIN, ModelSpec, Study, in_parallel, train_model
+from hmg.study.study import PRETRAIN, ModelSpec, Study
+from hmg.study.training import in_parallel, train_model
 
 
 def point_name(point: dict) -> str:

@@ -14,7 +14,8 @@ from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
 from hmg.paths import ROOT
-from hmg.study.steps import MODELS, Study, interval, per_seed, pooled, seed_groups, stress_tables
+from hmg.study.evaluation import interval, per_seed, pooled, seed_groups, stress_tables
+from hmg.study.study import MODELS, Study
 
 # The paper's numbers (hmg-paper.tex): durability on its 63 validation clips, and its Table of scores.
 PAPER_DURABILITY = {"HMG": ("9 of 63", 8.630), "MoCapAct-Large": ("5 of 63", 8.082)}
@@ -144,7 +145,7 @@ class Claims:
 @dataclass
 class _Inputs:
     """What the report is made of: the study, its records (the paper's protocol keyed by split, the stress
-    protocol by condition, as hmg.study.steps keys them) and the validation scores table."""
+    protocol by condition, as hmg.study.evaluation keys them) and the validation scores table."""
 
     study: Study
     records: dict
@@ -167,7 +168,7 @@ class _Inputs:
 
 def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None) -> str:
     """Write `REPORT.md` and `claims.csv` into the study's figures; returns the report's text. `scores` is
-    the motion-prediction table of `steps.prediction_scores_table` (validation)."""
+    the motion-prediction table of `evaluation.prediction_scores_table` (validation)."""
     x = _Inputs(study, records, scores)
     claims = _claims(x).table()
     if len(claims):

@@ -16,7 +16,8 @@ from matplotlib.ticker import NullFormatter
 from hmg.evaluate import metrics
 from hmg.io import save_figure, save_table
 from hmg.mocapact.dataset import describe, read_split
-from hmg.study.steps import ModelSpec, Study, interval, seed_groups
+from hmg.study.evaluation import interval, seed_groups
+from hmg.study.study import ModelSpec, Study
 
 REGIMES = ("scratch", "finetune")
 RESAMPLES = 2000

@@ -1,0 +1,170 @@
+"""The study of one scale: its parameters, loaded once, its run directories, and the models it trains
+(name -> regime, data, fraction, context). Every step takes a `Study`."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+
+from hmg.config import (
+    Params,
+    RolloutConfig,
+    StudyConfig,
+    TrainConfig,
+    load_params,
+    run_name,
+)
+from hmg.evaluate.rollout import plan_release
+from hmg.io import reclaim_temporaries
+from hmg.mocapact import h5
+from hmg.mocapact.dataset import clip_files, clip_frames, read_split
+from hmg.paths import RunPaths
+from hmg.sim import collect
+
+
+# The paper's models and ours: name -> how it is trained (hmg.learn.train's regime, data, fraction, context).
+@dataclass(frozen=True)
+class ModelSpec:
+    regime: str
+    data: str
+    fraction: float = 1.0
+    context: int | None = None
+    """1: the memoryless baseline (the same GPT, one observation of context)."""
+
+
+MODELS = {
+    "HMG": ModelSpec("finetune", "small"),
+    "MoCapAct-Large": ModelSpec("scratch", "large"),
+    "MoCapAct-Small": ModelSpec("scratch", "small"),
+    "HMG-quarter": ModelSpec("finetune", "small", 0.25),
+    "HMG-half": ModelSpec("finetune", "small", 0.5),
+    "Memoryless-Large": ModelSpec("scratch", "large", context=1),
+}
+MAIN = ("HMG", "MoCapAct-Large", "MoCapAct-Small")
+PRETRAIN = ModelSpec("pretrain", "large")
+
+
+@functools.lru_cache
+def _files_rollouts(data_dir: Path) -> int:
+    """S + R of a MoCapAct directory's first clip file, read once per directory (`Study.models` asks often)."""
+    first = clip_files(data_dir)[0]
+    with h5.open_clip(first) as f:
+        return sum(h5.rollout_counts(f, first))
+
+
+@dataclass(frozen=True)
+class Study:
+    """One scale's study: its parameters, loaded once, and where its runs and figures live."""
+
+    params: Params
+    paths: RunPaths
+
+    @property
+    def config(self) -> StudyConfig:
+        return self.params.study
+
+    @property
+    def scale(self) -> str:
+        return self.params.scale
+
+    @property
+    def figures(self) -> Path:
+        return self.paths.figures
+
+    @property
+    def models(self) -> dict[str, ModelSpec]:
+        """The named models (MODELS), then the scaling curve's other sizes (`Scratch-<r>`, `HMG-<r>`: r
+        rollouts per snippet)."""
+        out = dict(MODELS)
+        for regime, sizes in (("scratch", self.config.scaling_rollouts), ("finetune", self.config.finetune_rollouts)):
+            for r in sizes:
+                spec = self.sized(regime, r)
+                if spec not in out.values():
+                    out[f"{'Scratch' if regime == 'scratch' else 'HMG'}-{r}"] = spec
+        return out
+
+    def sized(self, regime: str, rollouts: int) -> ModelSpec:
+        """The model trained on the first `rollouts` rollouts per snippet (start and random-start ones in
+        proportion): a share of Small where Small holds that many, else of Large (Small is nested in Large)."""
+        small, large = (self.rollouts_per_snippet(s) for s in ("small", "large"))
+        if not 0 < rollouts <= large:
+            raise ValueError(f"study: {rollouts} rollouts per snippet, expected 1 to Large's {large}")
+        return (
+            ModelSpec(regime, "small", rollouts / small)
+            if rollouts <= small
+            else ModelSpec(regime, "large", rollouts / large)
+        )
+
+    @property
+    def linked(self) -> bool:
+        """Whether the data is linked MoCapAct data (or a stand-in of it): by data.mocapact_dir, or by
+        `make data MOCAPACT=DIR`'s links."""
+        return collect.is_linked(self.paths, self.params.data)
+
+    def rollouts_of(self, spec: ModelSpec) -> int:
+        """Rollouts per snippet of a model's training set."""
+        return round(spec.fraction * self.rollouts_per_snippet(spec.data))
+
+    def rollouts_per_snippet(self, name: str) -> int:
+        """S + R of a set: the params' for the embedded data, the files' own for linked MoCapAct data (the
+        release: 20 and 200)."""
+        d = self.params.data
+        if not self.linked:
+            return 2 * (d.small_rollouts if name == "small" else d.large_rollouts)
+        return _files_rollouts(self.paths.dataset(name).resolve())
+
+    def scaling_names(self, regime: str) -> list[str]:
+        """The scaling curve's models of a regime, smallest set first."""
+        sizes = self.config.scaling_rollouts if regime == "scratch" else self.config.finetune_rollouts
+        by_spec = {spec: name for name, spec in self.models.items()}
+        return [by_spec[self.sized(regime, r)] for r in sorted(sizes)]
+
+    def release_episodes(self, clips, cfg: RolloutConfig, whole: bool = False) -> dict:
+        """`evaluate`'s plan on linked MoCapAct data (`plan_release`: MoCapAct's clip experts or replayed
+        start-rollouts, the mocap file as the reference); {} on the embedded data."""
+        if not self.linked:
+            return {}
+        return plan_release(self.paths.dataset("large"), list(clips), cfg, self.params.data, whole)
+
+    def seeds_of(self, name: str, seeds=None) -> tuple[int, ...]:
+        """The training seeds of a model: the main ones (or `seeds`), or the ablations'."""
+        if name not in self.models:
+            raise ValueError(f"model {name!r}: expected one of {', '.join(self.models)}")
+        if seeds is not None and not (
+            isinstance(seeds, (list, tuple))
+            and seeds
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)
+        ):
+            raise ValueError(f"seeds: {seeds!r}, expected a list of training seeds >= 0, e.g. -y 'seeds: [0, 1]'")
+        if name in MAIN:
+            return tuple(seeds) if seeds is not None else self.config.seeds
+        return self.config.ablation_seeds
+
+    def run_dir(self, spec: ModelSpec, seed: int) -> Path:
+        return self.paths.models / run_name(spec.regime, spec.data, spec.fraction, spec.context, seed)
+
+    def train_config(self, spec: ModelSpec, seed: int, **extra) -> TrainConfig:
+        """A model's training configuration: the scale's parameters, then the model's own, then `extra`
+        (TrainConfig fields, e.g. a calibration point's lr)."""
+        overrides = {"data": spec.data, "fraction": spec.fraction, "seed": seed, **extra}
+        if spec.context is not None:
+            overrides["context"] = spec.context
+        if spec.regime == "finetune":
+            overrides["init"] = str(self.run_dir(PRETRAIN, 0))
+        return self.params.train_config(spec.regime, **overrides)
+
+    def clips(self, splits) -> dict[str, int]:
+        """Frame counts of the behaviours of `splits`."""
+        data_dir = self.paths.dataset("large")
+        return clip_frames(data_dir, [c for split in splits for c in read_split(data_dir, split)])
+
+
+def open_study(scale: str, runs: str | None = None) -> Study:
+    """The study of a scale (or of a params file), its runs under `runs` (default: runs/)."""
+    if runs is not None and not isinstance(runs, (str, Path)):
+        raise ValueError(f"runs: {runs!r}, expected a directory (None: runs/)")
+    params = load_params(scale)
+    paths = RunPaths.for_scale(params.scale, runs)
+    reclaim_temporaries(paths.root, recursive=True)  # what a killed run left, before anything reads the tree
+    return Study(params, paths)
