@@ -115,8 +115,10 @@ def write_json(path: str | os.PathLike, value, indent: int | None = None) -> Pat
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
-    """The records of a JSON-lines file (a training log), blank lines skipped."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line]
+    """The records of a JSON-lines file (a training log, appended a line at a time), blank lines skipped, and
+    a last line without its newline too: a write in progress, or one that a kill cut short."""
+    lines = Path(path).read_text().splitlines(keepends=True)
+    return [json.loads(line) for line in lines if line.endswith("\n") and line.strip()]
 
 
 def save_table(df: pd.DataFrame, directory: str | os.PathLike, name: str, caption: str) -> list[Path]:

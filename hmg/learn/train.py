@@ -436,12 +436,10 @@ def _with_config(model: GPT, config) -> GPT:
 
 
 def _truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past the step we resume from, so the log reads as one uninterrupted run, and a last
-    line that a kill cut short (the log is appended to, a line at a time)."""
+    """Drop log lines past the step we resume from (and a last line that a kill cut short), so the log
+    reads as one uninterrupted run."""
     if path.exists():
-        whole = path.read_text().splitlines(keepends=True)
-        lines = [json.loads(line) for line in whole if line.endswith("\n") and line.strip()]
-        write_text(path, "".join(json.dumps(line) + "\n" for line in lines if line["step"] <= step))
+        write_text(path, "".join(json.dumps(line) + "\n" for line in read_jsonl(path) if line["step"] <= step))
 
 
 def _wall(log_path: Path) -> float:

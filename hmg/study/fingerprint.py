@@ -71,25 +71,19 @@ def training_fingerprint(runs: dict[str, Path]) -> pd.DataFrame:
     rows = []
     for name, run in runs.items():
         log = read_jsonl(run / "log.jsonl")
-        picked = sorted({*(2**k - 1 for k in range(len(log).bit_length()) if 2**k - 1 < len(log)), len(log) - 1})
-        rows += [(name, log[i]["step"], log[i]["train_loss"]) for i in picked if i >= 0]
+        picked = sorted({2**k - 1 for k in range(len(log).bit_length())} | {len(log) - 1}) if log else []
+        rows += [(name, log[i]["step"], log[i]["train_loss"]) for i in picked]
     return pd.DataFrame(rows, columns=["run", "step", "train_loss"])
 
 
 def machine() -> dict:
     """What the numerics depend on: the processor, its vector units as numpy and torch see them, the BLAS
     kernel, core count and versions, and the settings under which the collection runs."""
-    model = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in _read("/proc/cpuinfo").splitlines()
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    flags = next(
-        (line.split(":", 1)[1].split() for line in _read("/proc/cpuinfo").splitlines() if line.startswith("flags")), []
-    )
+    cpuinfo = {}  # the first processor's fields
+    for line in _read("/proc/cpuinfo").splitlines():
+        key, _, value = line.partition(":")
+        cpuinfo.setdefault(key.strip(), value.strip())
+    model, flags = cpuinfo.get("model name", platform.processor()), cpuinfo.get("flags", "").split()
     features = np._core._multiarray_umath.__cpu_features__
     return {
         "processor": model,

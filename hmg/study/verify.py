@@ -82,29 +82,29 @@ def verify(figures: str | Path, reference: Reference) -> Verification:
     figures = Path(figures)
     if not figures.is_dir():
         raise FileNotFoundError(f"{figures}: no figures to verify, expected a directory the study wrote (make figures)")
-    ours = sorted(p.relative_to(figures).as_posix() for p in figures.rglob("*") if p.is_file())
+    ours = {p.relative_to(figures).as_posix() for p in figures.rglob("*") if p.is_file()}
     v = Verification(reference.spec)
-    v.extra = [n for n in ours if n not in reference.names()]
+    v.extra = sorted(ours - set(reference.names()))
+    theirs = {}  # each reference file read once (from git: one process each)
     for name in reference.names():
         if name not in ours:
             v.missing.append(name)
             continue
-        theirs, mine = reference.read(name), (figures / name).read_bytes()
-        (v.identical if theirs == mine else v.different).append(name)
+        theirs[name], mine = reference.read(name), (figures / name).read_bytes()
+        (v.identical if theirs[name] == mine else v.different).append(name)
         if name.endswith(".csv") and name != "data_fingerprint.csv":
-            _compare_table(name, _csv(theirs), _csv(mine), v)
+            _compare_table(name, _csv(theirs[name]), _csv(mine), v)
     if "claims.csv" in reference.names():
-        v.verdicts = _verdicts(_csv(reference.read("claims.csv")), figures / "claims.csv")
-    v.fingerprints = "data_fingerprint.csv" in reference.names() and (figures / "data_fingerprint.csv").is_file()
+        claims = theirs.get("claims.csv") or reference.read("claims.csv")
+        v.verdicts = _verdicts(_csv(claims), figures / "claims.csv")
+    v.fingerprints = "data_fingerprint.csv" in theirs
     if v.fingerprints:
-        v.parted = first_difference(
-            _csv(reference.read("data_fingerprint.csv")), pd.read_csv(figures / "data_fingerprint.csv")
-        )
-    for name in reference.names():
-        if name.endswith("_fingerprint.csv") and name != "data_fingerprint.csv" and (figures / name).is_file():
-            v.training += training_differences(_csv(reference.read(name)), pd.read_csv(figures / name))
-    if "machine.json" in reference.names() and (figures / "machine.json").is_file():
-        v.machines = (json.loads(reference.read("machine.json")), json.loads((figures / "machine.json").read_text()))
+        v.parted = first_difference(_csv(theirs["data_fingerprint.csv"]), pd.read_csv(figures / "data_fingerprint.csv"))
+    for name in theirs:
+        if name.endswith("_fingerprint.csv") and name != "data_fingerprint.csv":
+            v.training += training_differences(_csv(theirs[name]), pd.read_csv(figures / name))
+    if "machine.json" in theirs:
+        v.machines = (json.loads(theirs["machine.json"]), json.loads((figures / "machine.json").read_text()))
     return v
 
 
