@@ -68,7 +68,8 @@ endif
 # evaluation records), so a second `make figures` reruns nothing.
 NB_DIR    := $(RUNS)/notebooks
 NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_metrics 07_qualitative
-PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200
+# --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
+PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
 NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
 # The notebooks run on every module but the benchmarks, the recipe sweep and the rerun check.
 NB_SRC    := $(filter-out hmg/bench/% hmg/study/calibrate.py hmg/study/verify.py,$(wildcard hmg/*.py hmg/*/*.py))

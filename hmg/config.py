@@ -169,9 +169,10 @@ class TrainConfig:
     lr: float = 1e-3
     """Peak learning rate of AdamW."""
     schedule: str = "cosine"
-    """cosine (linear warm-up, then cosine to min_lr_ratio · lr) or constant (MoCapAct)."""
+    """cosine (linear warm-up, then cosine to min_lr_ratio · lr over `steps`) or constant (linear warm-up,
+    then lr: the schedule of a run that stops early; MoCapAct's, with warmup 0)."""
     warmup: int = 100
-    """Steps of linear warm-up (cosine schedule)."""
+    """Steps of linear warm-up."""
     min_lr_ratio: float = 0.1
     """The cosine schedule ends at this share of lr."""
     weight_decay: float = 0.1
@@ -186,6 +187,12 @@ class TrainConfig:
     """Lower bound on the normalisation variance (0: MoCapAct's (x - μ)/sqrt(var + 1e-8))."""
     val_interval: int = 200
     """Steps between validations (and best.pt updates)."""
+    patience: int = 0
+    """Early stopping: the run stops after this many validations without a new best validation MSE
+    (`steps` is then the cap); 0: it trains all `steps`."""
+    snapshot_from: int = 0
+    """Keep the weights at log-spaced steps, snapshot_from · 2^k up to the run's last step
+    (snapshots/step-<s>.pt, each validated): the closed-loop learning curves; 0: none."""
     val_windows: int = 2048
     """Validation windows drawn once per run (a fixed subset)."""
     checkpoint_interval: int = 500
@@ -218,7 +225,7 @@ class TrainConfig:
             (self.schedule in ("cosine", "constant"), f"schedule: {self.schedule!r}, expected cosine or constant"),
             *positive(self, "steps", "batch_size", "lr", "grad_clip"),
             *positive(self, "val_interval", "val_windows", "checkpoint_interval", "log_interval"),
-            *at_least(self, 0, "warmup", "weight_decay", "obs_var_floor", "seed"),
+            *at_least(self, 0, "warmup", "weight_decay", "obs_var_floor", "seed", "patience", "snapshot_from"),
             *at_least(self, 1, "threads"),
             (0 <= self.min_lr_ratio <= 1, f"min_lr_ratio: {self.min_lr_ratio}, expected 0 <= ratio <= 1"),
             (all(0 <= b < 1 for b in self.betas), f"betas: {self.betas}, expected two values in [0, 1)"),
@@ -288,9 +295,15 @@ class StudyConfig:
     """`params/<scale>.yaml` study: seeds, training parallelism, and the evaluation protocols."""
 
     seeds: tuple[int, ...] = (0,)
-    """Training seeds of HMG, MoCapAct-Large and MoCapAct-Small (one pretraining run serves all)."""
+    """Training seeds of HMG and MoCapAct-Small (the two sides of the data-efficiency claim)."""
+    large_seeds: tuple[int, ...] = ()
+    """Training seeds of MoCapAct-Large (empty: `seeds`)."""
+    pretrain_seeds: tuple[int, ...] = (0,)
+    """Pretraining runs; fine-tuning seed s starts from pretrain_seeds[s mod their number], so that HMG's
+    interval holds the pretraining's own variance."""
     ablation_seeds: tuple[int, ...] = (0,)
-    """Training seeds of HMG on 1/4 and 1/2 of Small and of the memoryless baseline."""
+    """Training seeds of every other model: HMG on 1/4 and 1/2 of Small, the memoryless baseline and the
+    other sizes of the scaling curve."""
     jobs: int = 1
     """Training runs at once, each with train.threads torch threads."""
     train_prompts: int = 2
@@ -307,25 +320,35 @@ class StudyConfig:
     """Std of the execution noise of the long-horizon condition."""
     long_splits: tuple[str, ...] = ("val",)
     """Behaviours of the long-horizon condition (its episodes are long: validation behaviours only by default)."""
+    curve_prompts: int = 2
+    """Closed-loop learning curves: episodes per validation behaviour at each checkpoint of a run."""
     stress_prompts: int = 1
     """Episodes per behaviour in the stress protocols (the pushes: every behaviour)."""
     continuation_seconds: float = 3.0
     """The continuation metric: joint error to the reference over this long after the prompt."""
     gain_windows: int = 256
     """Validation windows of the feedback gains (‖∂a/∂o‖; one backward pass per action dimension)."""
-    scaling_rollouts: tuple[int, ...] = ()
+    scaling_rollouts: tuple[float, ...] = ()
     """The data-scaling curve: rollouts per snippet (start- and random-start ones together) of each
     from-scratch size, nested subsets of Large (Small and Large among them); empty: no curve."""
-    finetune_rollouts: tuple[int, ...] = ()
+    finetune_rollouts: tuple[float, ...] = ()
     """... of each size fine-tuned from the one pretraining run (HMG on Small and on its shares)."""
 
     def __post_init__(self):
         require(
             *(
                 (len(v) > 0 and _distinct(v) and min(v) >= 0, f"{k}: {v}, expected distinct seeds >= 0")
-                for k, v in (("seeds", self.seeds), ("ablation_seeds", self.ablation_seeds))
+                for k, v in (
+                    ("seeds", self.seeds),
+                    ("pretrain_seeds", self.pretrain_seeds),
+                    ("ablation_seeds", self.ablation_seeds),
+                )
             ),
-            *at_least(self, 1, "jobs", "train_prompts", "val_prompts", "stress_prompts"),
+            (
+                _distinct(self.large_seeds) and all(s >= 0 for s in self.large_seeds),
+                f"large_seeds: {self.large_seeds}, expected distinct seeds >= 0 (or none: seeds)",
+            ),
+            *at_least(self, 1, "jobs", "train_prompts", "val_prompts", "stress_prompts", "curve_prompts"),
             *(
                 (_distinct(v) and all(r > 0 for r in v), f"{k}: {v}, expected distinct rollout counts > 0")
                 for k, v in (("scaling_rollouts", self.scaling_rollouts), ("finetune_rollouts", self.finetune_rollouts))
@@ -354,17 +377,18 @@ class CalibrationConfig:
     points: tuple[dict, ...] = ()
     """One training run each: a regime, a data set, and TrainConfig overrides (lr, dropout, steps, ...)."""
     budgets: tuple[int, ...] = ()
-    """Candidates for the budget N (train.budget): Small and Large trained from scratch for N steps each."""
+    """Candidates for the budget N (train.budget), the step cap of the runs on Large: read off MoCapAct-Large's
+    calibration run, trained to the largest."""
     minutes: float = 0.0
-    """The time budget: the study's training at N, estimated from the runs' pace, must fit in this many
-    minutes (0: no limit)."""
-    tolerance: float = 0.01
-    """A validation MSE improves when it falls by more than this share."""
+    """The time budget: the study's training at N, estimated from the calibration runs' pace and steps, must
+    fit in this many minutes (0: no limit); N is the largest that fits."""
+    seed: int = 100
+    """Training seed of every point: one that the study does not use, so the recipe is not chosen on its runs."""
 
     def __post_init__(self):
         require(
             *at_least(self, 1, "jobs", "prompts"),
-            *at_least(self, 0, "push", "minutes", "tolerance"),
+            *at_least(self, 0, "push", "minutes", "seed"),
             (all(n > 0 for n in self.budgets), f"budgets: {self.budgets}, expected step counts > 0"),
         )
         for i, point in enumerate(self.points):
@@ -372,7 +396,9 @@ class CalibrationConfig:
             check_section(TrainConfig, point, f"points[{i}]")
 
 
-TRAIN_SECTIONS = ("common", *REGIMES)
+# small_data: the settings of every run whose action data is Small or a share of it (HMG and MoCapAct-Small,
+# on all of Small or a share): early stopping, with its own step cap, where train.budget sets the others'.
+TRAIN_SECTIONS = ("common", *REGIMES, "small_data")
 # The paper's budget rule (its Table 1): pretraining and both from-scratch baselines take the same N
 # optimiser steps (2 M), fine-tuning N/5 (400 K). train.budget sets N for a scale.
 BUDGET_DIVISOR = {"pretrain": 1, "scratch": 1, "finetune": 5}
@@ -399,19 +425,28 @@ class Params:
     loaded); `train_config` combines them into one run's configuration."""
     budget: int | None = None
     """train.budget: N, the optimiser steps of pretraining and of every from-scratch run; fine-tuning
-    takes N/5 (BUDGET_DIVISOR). None: each regime's own `steps`."""
+    takes N/5 (BUDGET_DIVISOR), unless train.small_data sets the steps of the runs on Small. None: each
+    regime's own `steps`."""
     rollout: RolloutConfig = RolloutConfig()
     study: StudyConfig = StudyConfig()
     calibration: CalibrationConfig = CalibrationConfig()
 
     def train_config(self, regime: str, source: str = "", **overrides) -> TrainConfig:
-        """train.common, then train.<regime> (its steps from train.budget), then `overrides` (from
-        `source`, named in errors)."""
+        """train.common, then train.<regime> (its steps from train.budget), then train.small_data where the
+        run's data is Small, then `overrides` (from `source`, named in errors)."""
+        return build_config(
+            TrainConfig,
+            {**self._regime_values(regime, overrides.get("data")), **overrides, "regime": regime},
+            f"{self.path}: train.{regime}{source}",
+        )
+
+    def _regime_values(self, regime: str, data: str | None = None) -> dict:
         values = {**self.train.get("common", {}), **self.train.get(regime, {})}
         if self.budget is not None:
             values["steps"] = budget_steps(self.budget, regime)
-        values |= {**overrides, "regime": regime}
-        return build_config(TrainConfig, values, f"{self.path}: train.{regime}{source}")
+        if (data or values.get("data", TrainConfig.data)) == "small":
+            values |= self.train.get("small_data", {})
+        return values
 
     def rollout_config(self, source: str = "", **overrides) -> RolloutConfig:
         """The scale's motion-completion settings, then `overrides` (from `source`, named in errors)."""
@@ -551,24 +586,22 @@ def load_params(scale_or_path: str) -> Params:
         )
     train = {name: check_section(TrainConfig, value or {}, f"{path}: train.{name}") for name, value in train.items()}
     if budget is not None:
-        fixed = [name for name, values in train.items() if "steps" in values]
+        fixed = [name for name, values in train.items() if "steps" in values and name != "small_data"]
         if fixed:
             raise ValueError(
                 f"{path}: train.{fixed[0]}: steps: {train[fixed[0]]['steps']}, but train.budget ({budget}) sets every "
-                "regime's steps (pretraining and scratch N, fine-tuning N/5); remove one of them"
+                "regime's steps (pretraining and scratch N, fine-tuning N/5; train.small_data may cap the runs on "
+                "Small); remove one of them"
             )
+    params = Params(scale=scale, path=str(path), train=train, budget=budget)
     for regime in REGIMES:  # ranges now, not when a run starts; a fine-tuning run's init comes at run time
-        values = {"init": "(at run time)"} if regime == "finetune" else {}
-        values |= {**train.get("common", {}), **train.get(regime, {}), "regime": regime}
-        if budget is not None:
-            values["steps"] = budget_steps(budget, regime)
-        build_config(TrainConfig, values, f"{path}: train.common + train.{regime}")
-    return Params(
-        scale=scale,
-        path=str(path),
+        for data in ("large", "small"):
+            values = {"init": "(at run time)"} if regime == "finetune" else {}
+            values |= {**params._regime_values(regime, data), "data": data, "regime": regime}
+            build_config(TrainConfig, values, f"{path}: train.common + train.{regime} (on {data})")
+    return dataclasses.replace(
+        params,
         data=build_config(DataConfig, section("data"), f"{path}: data"),
-        train=train,
-        budget=budget,
         rollout=build_config(RolloutConfig, section("rollout"), f"{path}: rollout"),
         study=build_config(StudyConfig, section("study"), f"{path}: study"),
         calibration=build_config(CalibrationConfig, section("calibration"), f"{path}: calibration"),

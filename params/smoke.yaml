@@ -11,18 +11,22 @@ data:
   seed: 0
   workers: 2
 train:
-  budget: 60
-  common: {preset: nano, batch_size: 16, lr: 1.0e-3, warmup: 10, val_interval: 30,
-           val_windows: 256, checkpoint_interval: 30, log_interval: 10, obs_var_floor: 1.0e-4}
+  budget: 60              # the runs on Large; those on Small stop by patience or at small_data's cap
+  common: {preset: nano, batch_size: 16, lr: 1.0e-3, schedule: constant, warmup: 10, val_interval: 10,
+           patience: 2, snapshot_from: 10, val_windows: 256, checkpoint_interval: 30, log_interval: 10,
+           obs_var_floor: 1.0e-4}
   pretrain: {data: large}
   finetune: {data: small, lr: 3.0e-4}
   scratch: {data: large}
+  small_data: {steps: 80}
 rollout: {max_steps: 80, batch_size: 4, workers: 2}
-study: {seeds: [0, 1], ablation_seeds: [0], jobs: 2, train_prompts: 1, val_prompts: 2, pushes: [10, 30],
-        push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6,
-        scaling_rollouts: [1, 2, 4], finetune_rollouts: [1, 2]}
+study: {seeds: [0, 1], pretrain_seeds: [0, 1], ablation_seeds: [0], jobs: 2, train_prompts: 1, val_prompts: 2,
+        curve_prompts: 1, pushes: [10, 30], push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1,
+        continuation_seconds: 0.6, scaling_rollouts: [0.5, 1, 2, 4], finetune_rollouts: [0.5, 1, 2]}
 calibration:
   jobs: 2
   budgets: [20]
   points:
     - {regime: finetune, data: small, steps: 20}
+    - {regime: scratch, data: small, steps: 20}
+    - {regime: scratch, data: large}

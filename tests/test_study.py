@@ -1,5 +1,7 @@
 """The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -8,35 +10,26 @@ from hmg.__main__ import main
 from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.paths import RunPaths
 from hmg.study import ModelSpec, Study
-from hmg.study.calibrate import last_third_gain
-from hmg.study.report import Claims
 from hmg.study.scaling import crossing
+from hmg.study.verdicts import Claims
 
 
 def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     paths, _ = tiny_runs
     assert main(["calibrate", "--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
     figures = paths.root / "figures"
-    table = (figures / "calibration.csv").read_text().splitlines()
-    assert table[0].startswith("regime,data,share of the set,lr,dropout,steps,best val MSE")
-    assert [row.split(",")[0] for row in table[1:]] == ["finetune"]
+    table = pd.read_csv(figures / "calibration.csv")
+    columns = ["regime", "data", "share of the set", "lr", "dropout", "warmup", "step cap", "steps"]
+    assert list(table.columns[:8]) == columns
+    assert list(table.regime) == ["finetune", "scratch", "scratch"] and set(table.stopped) <= {"patience", "cap"}
     assert (figures / "calibration.png").exists() and (figures / "calibration_budget.png").exists()
-    for data in ("small", "large"):
-        assert (paths.root / "calibration" / f"data{data}-regimescratch-steps20-val_interval1" / "record.json").exists()
+    large = json.loads((paths.root / "calibration" / "datalarge-regimescratch" / "config.json").read_text())
+    assert large["train"]["seed"] == 100 and large["train"]["steps"] == 20  # the calibration seed, the largest N
     budget = pd.read_csv(figures / "calibration_budget.csv")
-    assert list(budget.N) == [20] and list(budget["fine-tuning N/5"]) == [4] and list(budget.chosen) == [True]
-    assert {"small: last-third gain", "large: last-third gain", "small: epochs", "study training (min, est.)"} <= set(
-        budget.columns
-    )
+    assert list(budget.N) == [20] and list(budget.chosen) == [True]
+    assert {"large: still improving at N", "small: stopped", "small: training MSE still falling"} <= set(budget.columns)
     caption = (figures / "calibration_budget.md").read_text()
-    assert "params/smoke.yaml has train.budget = 60" in caption
-
-
-def test_last_third_gain_reads_the_end_of_a_run():
-    flat = [{"step": s, "val_mse": v} for s, v in ((10, 2.0), (20, 1.0), (30, 1.0))]
-    falling = [{"step": s, "val_mse": v} for s, v in ((10, 2.0), (20, 1.0), (30, 0.5))]
-    assert last_third_gain(flat, 30) == 0.0 and last_third_gain(falling, 30) == 0.5
-    assert last_third_gain([*falling[:2], {"step": 30, "val_mse": 1.5}], 30) == 0.0  # worse at the end: no gain
+    assert "params/smoke.yaml has train.budget = 60" in caption and "seed 100" in caption
 
 
 def test_sizes_of_the_scaling_curve_are_nested_shares_of_small_or_large():
@@ -108,3 +101,77 @@ def test_a_data_efficiency_verdict_is_untestable_where_the_premise_does_not_hold
         "as_long_as_large",
         "fractions_between",
     ]
+
+
+def test_shares_below_one_rollout_per_snippet_keep_every_kth_snippet_nested():
+    from hmg.mocapact.dataset import SnippetInfo, kept_episodes
+
+    snippets = [SnippetInfo(f"s{i}", 0, 100, 1, (90, 80)) for i in range(8)]
+    whole, half, quarter, eighth = (kept_episodes(snippets, f) for f in (1.0, 0.5, 0.25, 0.125))
+    assert whole == [[0, 1]] * 8 and half == [[0]] * 8
+    assert quarter == [[0], [], [0], [], [0], [], [0], []]
+    assert eighth == [[0], [], [], [], [0], [], [], []]
+    pairs = lambda kept: {(i, e) for i, k in enumerate(kept) for e in k}  # noqa: E731
+    assert pairs(eighth) < pairs(quarter) < pairs(half) < pairs(whole)
+
+
+def test_seeds_of_each_side_and_the_pretraining_each_fine_tuning_seed_starts_from():
+    config = StudyConfig(seeds=(0, 1, 2, 3, 4), large_seeds=(0, 1, 2), pretrain_seeds=(0, 1), ablation_seeds=(0, 1))
+    s = Study(Params("smoke", study=config), RunPaths.for_scale("smoke"))
+    assert s.seeds_of("HMG") == s.seeds_of("MoCapAct-Small") == (0, 1, 2, 3, 4)
+    assert s.seeds_of("MoCapAct-Large") == (0, 1, 2) and s.seeds_of("HMG-half") == (0, 1)
+    assert [s.pretraining_of(seed) for seed in range(5)] == [0, 1, 0, 1, 0]
+    assert s.pretraining_seeds(["MoCapAct-Small"]) == () and s.pretraining_seeds(["HMG"]) == (0, 1)
+    init = s.train_config(s.models["HMG"], 3).init
+    assert init.endswith("pretrain-large-s1")
+
+
+def test_quicker_reads_the_first_step_where_hmg_reaches_smalls_best():
+    from hmg.study.curves import grid, quicker
+
+    ones = np.ones(40)
+    lengths = {
+        ("MoCapAct-Small", seed, step): m * ones for seed in (0, 1) for step, m in ((25, 2.0), (50, 4.0), (100, 5.0))
+    }
+    lengths |= {("HMG", seed, step): m * ones for seed in (0, 1) for step, m in ((25, 3.0), (50, 6.0))}
+    race = quicker(lengths, pretraining_steps=1000)
+    assert (race["target_s"], race["small_steps"], race["hmg_steps"]) == (5.0, 100, 50)
+    assert race["share_quicker"] == {"fine-tuning": 1.0, "with pretraining": 0.0}
+    assert race["share_later"] == {"fine-tuning": 0.0, "with pretraining": 1.0}
+    # a seed that stopped early keeps its last (best) model on the pooled curve
+    lengths[("MoCapAct-Small", 1, 200)] = 9.0 * ones
+    steps, curve = grid(lengths, "MoCapAct-Small")
+    assert steps == [25, 50, 100, 200] and np.concatenate(curve[200]).mean() == 7.0
+    assert quicker(lengths, 0)["hmg_steps"] is None  # HMG never reaches 7 s
+
+
+def test_small_beyond_5s_is_decided_by_the_median_and_its_interval():
+    from hmg.study.verdicts import small_beyond_5s
+
+    def verdict(lengths_s):
+        claims = Claims({})
+        records = {("MoCapAct-Small", s, "val"): [{"length": v / 0.03} for v in lengths_s] for s in (0, 1)}
+        small_beyond_5s(claims, records, 15.0)
+        return claims.rows[0]["verdict"]
+
+    assert verdict([2.0, 3.0, 4.0, 4.5] * 10) == "supported"
+    assert verdict([6.0, 8.0, 9.0, 12.0] * 10) == "contradicted"
+    assert verdict([4.9, 5.1] * 20) == "not supported"
+
+
+def test_the_status_line_names_each_running_run_its_step_and_the_time_left(tmp_path):
+    from hmg.io import write_json
+    from hmg.study.watch import training_line
+
+    done, running, queued = (tmp_path / n for n in ("done", "running", "queued"))
+    for d in (done, running, queued):
+        d.mkdir()
+    write_json(done / "record.json", {"steps": 100})
+    (running / "log.jsonl").write_text(
+        "".join(
+            json.dumps(e) + "\n" for e in ({"step": 100, "wall_s": 10.0, "val_mse": 0.5}, {"step": 200, "wall_s": 20.0})
+        )
+    )
+    line = training_line({done: 100, running: 1000, queued: 1000}, jobs=2)
+    assert line.startswith("training: 1 of 3 runs done, 1 running, 1 queued, at most 2 min left")  # 1800 steps at 0.1 s, 2 jobs
+    assert "running step 200/1000, best val 0.5 at 100" in line

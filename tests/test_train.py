@@ -214,3 +214,43 @@ def test_bad_input(tiny_runs, tmp_path, capsys):
     # Same directory, other settings: refused rather than mixed.
     assert run(paths, "scratch", "--steps", "7", "--out", str(tmp_path / "act")) == 2
     assert "another configuration" in capsys.readouterr().err
+
+
+def test_early_stopping_ends_at_patience_keeps_snapshots_and_resumes_the_same(tiny_runs, tmp_path):
+    """A run on a tiny set overfits: it stops `patience` validations after its best, says so, and keeps its
+    weights at log-spaced steps; killed and rerun, it stops at the same step with the same weights."""
+    paths, _ = tiny_runs
+    args = "--steps 400 --data small --fraction 0.5 --schedule constant --patience 2 --snapshot-from 5".split()
+    cmd = [sys.executable, *"-m hmg train scratch --scale smoke --runs".split(), str(paths.root.parent), *TINY, *args]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([*cmd, "--out", str(tmp_path / "whole")], check=True, env=env, capture_output=True)
+    record = json.loads((tmp_path / "whole" / "record.json").read_text())
+    val = [(e["step"], e["val_mse"]) for e in read_jsonl(tmp_path / "whole" / "log.jsonl") if "val_mse" in e]
+    assert record["stopped"] == "patience" and record["steps"] < 400
+    assert record["steps"] == -(-(record["best_step"] + 2 * 10) // 10) * 10  # the first validation 2 after the best
+    assert min(v for _, v in val) == record["best_val_mse"]
+    snaps = sorted(int(p.stem.split("-")[1]) for p in (tmp_path / "whole" / "snapshots").glob("step-*.pt"))
+    assert snaps == [s for s in (5, 10, 20, 40, 80, 160, 320) if s <= record["steps"]]
+    assert {5, 10, 20} <= {s for s, _ in val}  # each snapshot is validated
+    snapshot = torch.load(tmp_path / "whole" / "snapshots" / "step-10.pt", weights_only=False)
+    assert snapshot["step"] == 10 and "optimizer" not in snapshot
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*cmd, "--out", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / "last.pt").exists() and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    subprocess.run([*cmd, "--out", str(killed)], check=True, env=env, capture_output=True)
+    assert json.loads((killed / "record.json").read_text()) | {"wall_s": 0} == record | {"wall_s": 0}
+    assert_same_weights(weights(tmp_path / "whole" / "best.pt"), weights(killed / "best.pt"))
+
+
+def test_constant_schedule_warms_up_then_holds():
+    from hmg.config import TrainConfig
+    from hmg.learn.train import is_snapshot, learning_rate
+
+    cfg = TrainConfig(schedule="constant", lr=1e-3, warmup=10, steps=100, snapshot_from=25)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-4) and learning_rate(cfg, 9) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 10) == learning_rate(cfg, 99) == 1e-3
+    assert [s for s in range(1, 500) if is_snapshot(cfg, s)] == [25, 50, 100, 200, 400]

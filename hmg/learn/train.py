@@ -8,9 +8,12 @@ finetune (the pretrained trunk with a new action head) and scratch (the baseline
 
 Pretraining regresses the next step's normalised observation with MSE: the paper calls its loss a
 cross-entropy, which has no meaning for continuous targets. A run writes `config.json`, a JSONL log and
-checkpoints (`last.pt` at an interval and at the end, `best.pt` by validation MSE) into its directory;
-rerunning the same command resumes from `last.pt` and ends with the same weights as an uninterrupted
-run. Batches are a pure function of (seed, step), so the data position is the step.
+checkpoints (`last.pt` at an interval and at the end, `best.pt` by validation MSE, and with
+`snapshot_from` the weights at log-spaced steps) into its directory. With `patience` a run stops when
+its validation MSE has not improved for that many validations (early stopping; `steps` is the cap),
+and its record says which ended it. Rerunning the same command resumes from `last.pt` and ends with
+the same weights as an uninterrupted run. Batches are a pure function of (seed, step), so the data
+position is the step.
 """
 
 from __future__ import annotations
@@ -72,10 +75,10 @@ def init_world() -> World:
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
-    if cfg.schedule == "constant":
-        return cfg.lr
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
+    if cfg.schedule == "constant":
+        return cfg.lr
     progress = min((step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1), 1.0)
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
@@ -309,24 +312,42 @@ class Run:
             _write_record(self.out, ckpt["record"])
         return ckpt["record"]
 
-    def checkpoint(self, path: Path, done: bool = False, record: dict | None = None) -> None:
-        if self.world.main:
-            save_checkpoint(
-                path,
-                {
-                    "train_config": self.stored,
-                    "model_config": asdict(self.model.config),
-                    "head": self.model.head_kind,
-                    "model": self.model.state_dict(),
-                    "optimizer": self.optimizer.state_dict(),
-                    "step": self.step,
-                    "best": list(self.best),
-                    "rng": {"torch": torch.get_rng_state()},
-                    "data_position": {"step": self.step, "batches": "numpy default_rng([seed, step])"},
-                    "done": done,
-                    "record": record,
-                },
-            )
+    def patience_ran_out(self) -> bool:
+        """Early stopping: `patience` validations (at the interval) since the best one, none better."""
+        cfg = self.cfg
+        return (
+            cfg.patience > 0
+            and self.best[1] >= 0
+            and self.step % cfg.val_interval == 0
+            and self.step - self.best[1] >= cfg.patience * cfg.val_interval
+        )
+
+    def checkpoint(self, path: Path, done: bool = False, record: dict | None = None, weights_only: bool = False):
+        """Save the run's state to `path` (`weights_only`: what a policy needs, without the optimiser)."""
+        if not self.world.main:
+            return
+        model = {
+            "train_config": self.stored,
+            "model_config": asdict(self.model.config),
+            "head": self.model.head_kind,
+            "model": self.model.state_dict(),
+            "step": self.step,
+        }
+        if weights_only:
+            save_checkpoint(path, model)
+            return
+        save_checkpoint(
+            path,
+            {
+                **model,
+                "optimizer": self.optimizer.state_dict(),
+                "best": list(self.best),
+                "rng": {"torch": torch.get_rng_state()},
+                "data_position": {"step": self.step, "batches": "numpy default_rng([seed, step])"},
+                "done": done,
+                "record": record,
+            },
+        )
 
     def loop(self, train_set: WindowDataset, val_set: WindowDataset, progress: bool) -> dict:
         """Train from the current step to the last; validate, log and checkpoint on the way."""
@@ -341,7 +362,7 @@ class Run:
         t0, samples = time.perf_counter(), 0
         wall0 = time.perf_counter() - _wall(self.log)  # a resumed run's clock goes on
         model.train()
-        while self.step < cfg.steps:
+        while self.step < cfg.steps and not self.patience_ran_out():
             step = self.step
             torch.manual_seed(cfg.seed * 1_000_003 + step * 1009 + world.rank)  # dropout: a function of the step
             for group in optimizer.param_groups:
@@ -362,12 +383,14 @@ class Run:
             samples += cfg.batch_size
             bar.update(1)
             record = None
-            if step % cfg.val_interval == 0 or step == cfg.steps:
+            if step % cfg.val_interval == 0 or step == cfg.steps or is_snapshot(cfg, step):
                 val = validate(model, cfg, val_set, world) if world.main else math.nan
                 record = {"val_mse": val}
                 if world.main and val < self.best[0]:
                     self.best = (val, step)
                     self.checkpoint(self.out / "best.pt")
+                if is_snapshot(cfg, step):
+                    self.checkpoint(snapshot_path(self.out, step), weights_only=True)
             if step % cfg.log_interval == 0 or record is not None:
                 elapsed = time.perf_counter() - t0
                 line = {
@@ -394,6 +417,7 @@ class Run:
             "steps": self.step,
             "best_val_mse": self.best[0],
             "best_step": self.best[1],
+            "stopped": "patience" if self.patience_ran_out() else "cap",
             "parameters": model.n_params(),
             "wall_s": _wall(self.log),
         }
@@ -401,6 +425,24 @@ class Run:
         if world.main:
             _write_record(self.out, final)
         return final
+
+
+def is_snapshot(cfg: TrainConfig, step: int) -> bool:
+    """Whether `step` is one of the log-spaced steps snapshot_from · 2^k."""
+    if cfg.snapshot_from <= 0 or step < cfg.snapshot_from or step % cfg.snapshot_from:
+        return False
+    ratio = step // cfg.snapshot_from
+    return ratio & (ratio - 1) == 0
+
+
+def snapshot_path(run: Path, step: int) -> Path:
+    return run / "snapshots" / f"step-{step}.pt"
+
+
+def snapshots(run: Path) -> dict[int, Path]:
+    """A run's snapshots by step, in order."""
+    found = {int(p.stem.removeprefix("step-")): p for p in (run / "snapshots").glob("step-*.pt")}
+    return dict(sorted(found.items()))
 
 
 def _stored(cfg: TrainConfig, out: Path) -> dict:

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from hmg.io import reclaim_temporaries, temporary_sibling
 from hmg.mocapact import h5
-from hmg.mocapact.dataset import clip_files, describe, describe_clip
+from hmg.mocapact.dataset import clip_files, describe, describe_clip, kept_episodes
 from hmg.mocapact.h5 import METRICS_FILE, DataError
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, GPT_OBSERVABLES, OBS_DIM
 from hmg.processes import die_with_parent
@@ -185,7 +185,7 @@ def build_cache(
         return final
     snippets = [s for c in infos for s in c.snippets]
     snippet_clip = np.repeat(np.arange(len(infos), dtype=np.int32), [len(c.snippets) for c in infos])
-    kept = [np.array(s.episodes(fraction), dtype=np.int32) for s in snippets]
+    kept = [np.array(k, dtype=np.int32) for k in kept_episodes(snippets, fraction)]
     episode_snippet = np.repeat(np.arange(len(snippets), dtype=np.int32), [len(k) for k in kept])
     episode_number = np.concatenate(kept)
     length = np.concatenate([np.array(s.lengths, dtype=np.int64)[k] for s, k in zip(snippets, kept)])

@@ -54,6 +54,21 @@ class SnippetInfo:
         return list(range(n_start)) + list(range(self.n_start, self.n_start + n_rsi))
 
 
+def kept_episodes(snippets: list[SnippetInfo], fraction: float) -> list[list[int]]:
+    """The episodes of each snippet (in a set's order) that a share of the set keeps; a smaller share keeps
+    a subset of a larger one. Down to one rollout per snippet, `SnippetInfo.episodes`; below it, the first
+    rollout of every k-th snippet, k = round(1 / (fraction · (S+R))), so ¼ and ½ of a set of two rollouts
+    per snippet stay distinct and nested."""
+    out = []
+    for i, snippet in enumerate(snippets):
+        per_snippet = fraction * len(snippet.lengths)
+        if round(per_snippet, 9) >= 1:
+            out.append(snippet.episodes(fraction))
+        else:
+            out.append([0] if i % round(1 / per_snippet) == 0 else [])
+    return out
+
+
 @dataclass(frozen=True)
 class ClipInfo:
     clip_id: str

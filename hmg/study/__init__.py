@@ -1,5 +1,6 @@
 """The study: the steps the notebooks call, one module per step (`data`, `training`, `evaluation`, `gains`,
-`qualitative`, over the `study` they all take), REPORT.md (`report`), the recipe sweep (`calibrate`), a rerun's
+`qualitative`, the closed-loop `curves`, over the `study` they all take), REPORT.md (`report`, with its
+`verdicts`), the recipe sweep (`calibrate`), a rerun's
 check against the committed figures (`verify`, with the data's `fingerprint`) and the figures (`plots`).
 
     from hmg import study
@@ -7,6 +8,7 @@ check against the committed figures (`verify`, with the data's `fingerprint`) an
     study.build_data(s)
 """
 
+from hmg.study.curves import CURVE_MODELS, curves_table, evaluate_curves
 from hmg.study.data import build_data, humanoid_picture, observables_table
 from hmg.study.evaluation import (
     continuation_table,
@@ -24,9 +26,17 @@ from hmg.study.qualitative import qualitative_figure, qualitative_groups
 from hmg.study.report import write_report
 from hmg.study.scaling import data_worth, scaling_names, scaling_table
 from hmg.study.study import MAIN, MODELS, PRETRAIN, ModelSpec, Study, open_study
-from hmg.study.training import learning_curves_figure, models_table, pretraining_curve, train_model, train_models
+from hmg.study.training import (
+    learning_curves_figure,
+    models_table,
+    pretraining_curve,
+    train_model,
+    train_models,
+    train_pretraining,
+)
 
 __all__ = [
+    "CURVE_MODELS",
     "MAIN",
     "MODELS",
     "PRETRAIN",
@@ -35,9 +45,11 @@ __all__ = [
     "build_data",
     "check_parameters",
     "continuation_table",
+    "curves_table",
     "data_worth",
     "dataset_size_figure",
     "episode_length_tables",
+    "evaluate_curves",
     "evaluate_models",
     "evaluate_stress",
     "feedback_gains",
@@ -56,5 +68,6 @@ __all__ = [
     "stress_figures",
     "train_model",
     "train_models",
+    "train_pretraining",
     "write_report",
 ]

@@ -3,19 +3,18 @@
     python -m hmg calibrate --scale default
 
 Each point of `params/<scale>.yaml` calibration.points is one training run (the scale's train
-parameters, then the point's own: regime, data, lr, dropout, steps, ...), trained `calibration.jobs`
-at a time, then measured three ways: the offline validation MSE (best and at the end), motion completion
-on the validation behaviours (the paper's protocol, 15 s), and the share still standing after a push on
-the pelvis (the stress protocol, where the paper's protocol saturates). Fine-tuning points start from the
-study's own pretraining run. The table and figure go to the scale's figures (`calibration.*`); the
+parameters for its regime and data, then the point's own: lr, warmup, fraction, ...) at the calibration
+seed, which the study does not use, trained `calibration.jobs` at a time, then measured three ways: the
+offline validation MSE (best, and where it stopped), motion completion on the validation behaviours (the
+paper's protocol, 15 s), and the share still standing after a push on the pelvis. Fine-tuning points start
+from the study's pretraining run 0. The table and figure go to the scale's figures (`calibration.*`); the
 chosen recipe is then written into the params file by hand, and the report quotes the table.
 
-The budget N (train.budget) is chosen from calibration.budgets by the paper's regime: Small and Large
-trained from scratch for N steps, N is the smallest budget at which Small's validation MSE has stopped
-improving over the last third of its run while Large's still improves, among the budgets whose study
-(every training run at N and N/5, estimated from these runs' pace) fits calibration.minutes. Where no
-budget meets the rule, the largest that fits is chosen and the table says the rule is not met
-(`calibration_budget.*`).
+The sizes and the budget N (`calibration_budget.*`): Small is sized so that MoCapAct-Small from scratch runs
+out of data (stops by patience while its training MSE still falls) well inside its cap; MoCapAct-Large's point
+trains to the largest candidate N, and each N reads its validation MSE and whether it still improved there.
+N is the largest candidate whose study (every run on Large at N, the runs on Small at the calibration
+points' steps, at their pace) fits calibration.minutes.
 """
 
 from __future__ import annotations
@@ -26,7 +25,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from hmg.config import budget_steps
 from hmg.evaluate import metrics
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
@@ -41,19 +39,15 @@ def point_name(point: dict) -> str:
 
 
 def train_point(study: Study, point: dict) -> dict:
+    """One point's run: the study's recipe for its regime and data, then the point's own settings, at the
+    calibration seed; MoCapAct-Large's at the largest candidate N (a constant rate after warm-up makes a
+    shorter budget a prefix of it)."""
     spec = ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
-    extra = {k: v for k, v in point.items() if k not in ("regime", "data", "fraction", "seed")}
-    cfg = study.train_config(spec, point.get("seed", 0), **extra)
+    extra = {k: v for k, v in point.items() if k not in ("regime", "data", "fraction")}
+    if spec.data == "large" and study.params.calibration.budgets and "steps" not in extra:
+        extra["steps"] = max(study.params.calibration.budgets)
+    cfg = study.train_config(spec, study.params.calibration.seed, **extra)
     return train(cfg, study.paths.calibration / point_name(point), study.paths, progress=False)
-
-
-def budget_point(data: str, steps: int) -> dict:
-    """A budget run: from scratch for `steps`, validated 24 times (the rule reads its last third)."""
-    return {"regime": "scratch", "data": data, "steps": steps, "val_interval": max(1, steps // 24)}
-
-
-def budget_points(study: Study) -> list[dict]:
-    return [budget_point(d, n) for n in study.params.calibration.budgets for d in SETS]
 
 
 def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
@@ -61,13 +55,11 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     points, push = section.points, section.push
     if not points and not section.budgets:
         raise ValueError(f"{study.params.path}: calibration.points and budgets are empty; nothing to sweep")
-    budget = [p for p in budget_points(study) if p not in points]
-    in_parallel(train_point, [(study, p) for p in budget], section.jobs, "budget runs", progress)
-    if section.budgets:
-        budget_table(study)
     if any(p.get("regime") == "finetune" for p in points):
-        train_model(study, PRETRAIN, 0, progress)
+        train_model(study, PRETRAIN, study.pretraining_of(section.seed), progress)
     records = in_parallel(train_point, [(study, p) for p in points], section.jobs, "calibration runs", progress)
+    if section.budgets and all(any(_is(p, *key) for p in points) for key in _BUDGET_RUNS):
+        budget_table(study, points)
     paper = study.params.rollout_config(episodes_per_clip=section.prompts)
     pushed = study.params.rollout_config(
         episodes_per_clip=1, push=float(push), max_steps=paper.prompt_steps + round(3.0 / CONTROL_TIMESTEP)
@@ -88,10 +80,13 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
                 "share of the set": config["train"]["fraction"],
                 "lr": config["train"]["lr"],
                 "dropout": config["model"]["dropout"],
-                "steps": config["train"]["steps"],
+                "warmup": config["train"]["warmup"],
+                "step cap": config["train"]["steps"],
+                "steps": record["steps"],
+                "stopped": record.get("stopped", "cap"),
                 "best val MSE": record["best_val_mse"],
                 "at step": record["best_step"],
-                "final val MSE": [entry["val_mse"] for entry in log if "val_mse" in entry][-1],
+                "val MSE where it stopped": [entry["val_mse"] for entry in log if "val_mse" in entry][-1],
                 "final train MSE": float(np.mean([entry["train_mse"] for entry in log[-5:]])),
                 "val episodes": len(completion),
                 "mean length (s)": metrics.seconds(completion).mean(),
@@ -107,11 +102,14 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
         table,
         paths.figures,
         "calibration",
-        f"Calibration sweep, scale `{study.scale}` (`make calibrate`), one seed per point: offline "
+        f"Calibration sweep, scale `{study.scale}` (`make calibrate`), one seed per point "
+        f"({study.params.calibration.seed}, which the study does not use), each run stopped by patience or at its "
+        "cap: offline "
         "validation MSE of the normalised target, motion completion on the validation behaviours "
         f"({paper.episodes_per_clip} prompts each, {paper.max_steps * CONTROL_TIMESTEP:g}-s cap), and the share of "
         "all behaviours still "
-        f"standing 3 s after a {push:g} N·s push on the pelvis.",
+        f"standing 3 s after a {push:g} N·s push on the pelvis. The paper: lr 3e-6 from scratch and 3e-7 to "
+        "fine-tune (57 M parameters, constant, no warm-up).",
     )
     save_figure(_figure(table, push), paths.figures, "calibration")
     return table
@@ -121,7 +119,7 @@ def _figure(table: pd.DataFrame, push: float):
     fig, (mse_ax, push_ax) = plt.subplots(1, 2, figsize=(10, 3.8))
     for regime_data, rows in table.groupby(["regime", "data"], sort=False):
         labels = [
-            f"lr {r.lr:g}, drop {r.dropout:g}, {r.steps} st" + ("" if r[2] == 1 else f", x{r[2]:g}")
+            f"lr {r.lr:g}, warm-up {r.warmup}, drop {r.dropout:g}, {r.steps} st" + ("" if r[2] == 1 else f", x{r[2]:g}")
             for r in rows.itertuples(index=False)
         ]
         mse_ax.scatter(labels, rows["best val MSE"], label=" on ".join(regime_data))
@@ -135,87 +133,107 @@ def _figure(table: pd.DataFrame, push: float):
     return fig
 
 
-SETS = ("small", "large")
-
-
-def last_third_gain(log: list[dict], steps: int) -> float:
-    """How much the last third of a run lowered its best validation MSE, as a share of the best before."""
-    val = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
-    before = min((v for step, v in val if step <= 2 * steps / 3), default=np.nan)
-    after = min((v for step, v in val if step > 2 * steps / 3), default=np.nan)
-    return float((before - min(before, after)) / before)
-
-
-def study_runs(study: Study) -> tuple[int, int]:
-    """(runs of N steps, runs of N/5 steps) that the study trains, pretraining included."""
-    counts = {"scratch": 1, "finetune": 0}
+def study_runs(study: Study) -> dict[str, int]:
+    """Runs that the study trains, by kind: on Large (pretraining included), from scratch on Small or a share
+    of it, fine-tuned."""
+    counts = {"large": len(study.pretraining_seeds()), "small scratch": 0, "finetune": 0}
     for name, spec in study.models.items():
-        counts[spec.regime] += len(study.seeds_of(name))
-    return counts["scratch"], counts["finetune"]
+        kind = "finetune" if spec.regime == "finetune" else "small scratch" if spec.data == "small" else "large"
+        counts[kind] += len(study.seeds_of(name))
+    return counts
 
 
-def budget_table(study: Study) -> pd.DataFrame:
-    """`calibration_budget.*`: per candidate N, how Small's and Large's validation MSE move over the last third
-    of their runs, the study's estimated training time, and the chosen N."""
-    section, paths, params = study.params.calibration, study.paths, study.params
-    full, short = study_runs(study)
+def _read(run) -> tuple[dict, dict, list[dict]]:
+    return (
+        json.loads((run / "config.json").read_text()),
+        json.loads((run / "record.json").read_text()),
+        read_jsonl(run / "log.jsonl"),
+    )
+
+
+def budget_table(study: Study, points: list[dict]) -> pd.DataFrame:
+    """`calibration_budget.*`: per candidate N, Large's validation MSE by N and whether it still improved there
+    (its best within the patience window before N), whether Small ran out of data (stopped by patience, its
+    training MSE still falling), and the study's estimated training time; N is the largest that fits."""
+    section, paths = study.params.calibration, study.paths
     jobs = max(1, study.config.jobs)
-    rows, logs, paces = [], {}, []
+    runs = {point_name(p): paths.calibration / point_name(p) for p in points}
+    by = {key: next(runs[point_name(p)] for p in points if _is(p, *key)) for key in _BUDGET_RUNS}
+    (_, large, large_log), (small_config, small, small_log) = (
+        _read(by[("scratch", "large")]),
+        _read(by[("scratch", "small")]),
+    )
+    finetunes = [_read(runs[point_name(p)])[1] for p in points if p["regime"] == "finetune"]
+    fine_steps = min((r["steps"] for r in finetunes), default=small["steps"])
+    pace = min(r["wall_s"] / r["steps"] for r in (large, small))  # s per step, two runs at a time
+    train_mse = [e["train_mse"] for e in small_log]
+    falling = np.mean(train_mse[-5:]) < np.mean(
+        [e["train_mse"] for e in small_log if e["step"] <= small["best_step"]][-5:]
+    )
+    counts = study_runs(study)
+    patience = small_config["train"]["patience"] * small_config["train"]["val_interval"]
+    rows = []
     for n in sorted(section.budgets):
-        row = {"N": n, "fine-tuning N/5": budget_steps(n, "finetune")}
-        for data in SETS:
-            run = paths.calibration / point_name(budget_point(data, n))
-            log, record = read_jsonl(run / "log.jsonl"), json.loads((run / "record.json").read_text())
-            logs[(data, n)] = log
-            config = json.loads((run / "config.json").read_text())
-            row[f"{data}: best val MSE"] = record["best_val_mse"]
-            row[f"{data}: at step"] = record["best_step"]
-            row[f"{data}: epochs"] = n * config["train"]["batch_size"] / config["train_windows"]
-            row[f"{data}: last-third gain"] = last_third_gain(log, n)
-            paces.append(record["wall_s"] / n)
-        row["small stopped"] = row["small: last-third gain"] <= section.tolerance
-        row["large improves"] = row["large: last-third gain"] > section.tolerance
-        rows.append(row)
+        val = [(e["step"], e["val_mse"]) for e in large_log if "val_mse" in e and e["step"] <= n]
+        best_step, best = min(val, key=lambda sv: sv[1]) if val else (0, np.nan)
+        steps = counts["large"] * n + counts["small scratch"] * small["steps"] + counts["finetune"] * fine_steps
+        rows.append(
+            {
+                "N": n,
+                "large: best val MSE by N": best,
+                "large: at step": best_step,
+                "large: still improving at N": n - best_step < patience,
+                "small: stopped": small.get("stopped", "cap"),
+                "small: steps": small["steps"],
+                "small: best val MSE": small["best_val_mse"],
+                "small: at step": small["best_step"],
+                "small: training MSE still falling": bool(falling),
+                "study training (min, est.)": pace * steps / jobs / 60,
+            }
+        )
     table = pd.DataFrame(rows)
-    pace = min(paces)  # s per step: the least slowed run (another job on the machine only slows a run)
-    table["study training (min, est.)"] = pace * (full * table["N"] + short * table["fine-tuning N/5"]) / jobs / 60
     table["fits the time budget"] = not section.minutes or table["study training (min, est.)"] <= section.minutes
     fits = table[table["fits the time budget"]]
-    meets = fits[fits["small stopped"] & fits["large improves"]]
-    chosen = meets["N"].min() if len(meets) else (fits["N"].max() if len(fits) else table["N"].min())
+    chosen = fits["N"].max() if len(fits) else table["N"].min()
     table["chosen"] = table["N"] == chosen
-    rule_met = bool(len(meets))
-    verdict = (
-        f"N = {chosen} meets the rule."
-        if rule_met
-        else f"No budget meets the rule within the time budget: N = {chosen}, the largest that fits, is chosen, and "
-        "Small's validation MSE still improves at its end there, so Small is not yet past its data."
-    )
+    ran_out = small.get("stopped") == "patience" and bool(falling)
     save_table(
         table,
         paths.figures,
         "calibration_budget",
-        f"The budget N, scale `{study.scale}` (`make calibrate`): MoCapAct-Small and MoCapAct-Large from scratch for N "
-        f"steps each (one seed). The paper's regime: Small's validation MSE has stopped improving over the last third "
-        f"of its run (gain <= {section.tolerance:.0%}) while Large's still improves; the study trains {full} runs of "
-        f"N steps and {short} of N/5 ({jobs} at a time), estimated at these runs' best pace ({pace:.3f} s per step) "
-        f"against a time budget of {section.minutes:g} min. {verdict} "
-        f"params/{study.scale}.yaml has train.budget = {params.budget}.",
+        f"The budget N and the sizes, scale `{study.scale}` (`make calibrate`, seed {section.seed}): MoCapAct-Small "
+        "and MoCapAct-Large from scratch with the study's recipe (early stopping). Small "
+        + (
+            "runs out of data: it stopped by patience while its training MSE still fell"
+            if ran_out
+            else "does NOT run out of data here: it did not stop by patience with its training MSE falling"
+        )
+        + f". The study trains {counts['large']} runs on Large (N steps at most), {counts['small scratch']} from "
+        f"scratch on Small or a share of it and {counts['finetune']} fine-tuned ({jobs} at a time), estimated at "
+        f"{pace:.3f} s per step with Small's and the quickest fine-tuning point's steps, against "
+        f"{section.minutes:g} min; "
+        f"N = {chosen} is the largest that fits. params/{study.scale}.yaml has train.budget = {study.params.budget}.",
     )
-    save_figure(_budget_figure(logs, sorted(section.budgets), chosen), paths.figures, "calibration_budget")
+    save_figure(_budget_figure(large_log, small_log, chosen), paths.figures, "calibration_budget")
     return table
 
 
-def _budget_figure(logs: dict, budgets: list[int], chosen: int):
-    fig, axes = plt.subplots(1, len(budgets), figsize=(3.6 * len(budgets), 3.4), squeeze=False, sharey=True)
-    for ax, n in zip(axes[0], budgets):
-        for data, style in zip(SETS, (":", "-")):
-            val = [(e["step"], e["val_mse"]) for e in logs[(data, n)] if "val_mse" in e]
-            ax.plot(*zip(*val), style, marker="o", ms=3, label=f"{data}")
-        ax.axvspan(2 * n / 3, n, color="grey", alpha=0.12, label="last third")
-        ax.set(title=f"N = {n}" + (" (chosen)" if n == chosen else ""), xlabel="optimiser step", yscale="log")
-        ax.grid(alpha=0.3, which="both")
-    axes[0, 0].set_ylabel("validation MSE (from scratch)")
-    axes[0, 0].legend(fontsize=7)
+_BUDGET_RUNS = (("scratch", "large"), ("scratch", "small"))
+
+
+def _is(point: dict, regime: str, data: str) -> bool:
+    return point["regime"] == regime and point["data"] == data and point.get("fraction", 1.0) == 1.0
+
+
+def _budget_figure(large_log: list[dict], small_log: list[dict], chosen: int):
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for log, name, style in ((small_log, "small", ":"), (large_log, "large", "-")):
+        val = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
+        ax.plot(*zip(*val), style, marker="o", ms=3, label=f"{name}: validation")
+        ax.plot([e["step"] for e in log], [e["train_mse"] for e in log], style, alpha=0.35, label=f"{name}: training")
+    ax.axvline(chosen, color="grey", lw=0.8, label=f"N = {chosen}")
+    ax.set(xlabel="optimiser step", ylabel="MSE (from scratch)", yscale="log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

@@ -9,13 +9,16 @@ from functools import cached_property
 import numpy as np
 import pandas as pd
 
-from hmg.config import LOCOMOTION_FAMILIES, budget_steps
+from hmg.config import LOCOMOTION_FAMILIES
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
 from hmg.paths import ROOT
-from hmg.study.evaluation import interval, per_seed, pooled, seed_groups, stress_tables
+from hmg.study import verdicts
+from hmg.study.evaluation import interval, per_seed, pooled, stress_tables
 from hmg.study.study import MODELS, Study
+from hmg.study.training import training_rule
+from hmg.study.verdicts import CLAIMS, PROTOCOLS, Claims, convergence
 
 # The paper's numbers (hmg-paper.tex): durability on its 63 validation clips, and its Table of scores.
 PAPER_DURABILITY = {"HMG": ("9 of 63", 8.630), "MoCapAct-Large": ("5 of 63", 8.082)}
@@ -30,118 +33,6 @@ def _markdown(df: pd.DataFrame) -> str:
     return df.to_markdown(index=False, floatfmt=".3g")
 
 
-# The claims: id -> statement (the paper's first, then ours).
-CLAIMS = {
-    "premise": "MoCapAct-Large outlasts MoCapAct-Small: ten times the data helps a model trained from scratch",
-    "data_efficiency": "HMG outlasts MoCapAct-Small: pretraining on observations makes the action data go further",
-    "as_long_as_large": "HMG controls about as long as MoCapAct-Large (not significantly shorter)",
-    "fractions_between": "HMG on ¼ and ½ of Small lies between MoCapAct-Small and MoCapAct-Large",
-    "small_fails_beyond_5s": "MoCapAct-Small cannot generate beyond about 5 s",
-    "scores_at_least_large": "HMG's FID, ADE and FDE are at least as good as MoCapAct-Large's",
-    "div_vs_real": "HMG's DIV deviates from Real's (paper: 8.22 vs 7.53)",
-    "context_matters": "The GPT's context matters: MoCapAct-Large continues the prompt better than the memoryless GPT",
-    "context_robust": "Ours: the GPT's context makes MoCapAct-Large more robust than the memoryless GPT",
-    "pretraining_continuation": "Ours: pretraining helps the continuation (HMG closer to the reference than Small)",
-    "small_robust_to_noise": "Ours: MoCapAct-Small is more robust to execution noise than MoCapAct-Large",
-}
-# Claims about data efficiency only mean something where more data helps from scratch on the same measure.
-GATED_ON_PREMISE = ("data_efficiency", "fractions_between")
-PROTOCOLS = {
-    "paper": "the paper's protocol",
-    "push": "stress: pushes",
-    "noise": "stress: long horizon, execution noise",
-    "continuation": "continuation after the prompt",
-    "scores": "motion prediction scores",
-}
-
-
-class Claims:
-    """The verdict table: one row per (claim, protocol, split) with the evidence and a permutation p-value."""
-
-    def __init__(self, records: dict):
-        self.records, self.rows = records, []
-
-    def compare(
-        self,
-        claim: str,
-        protocol: str,
-        split: str,
-        a: str,
-        b: str,
-        condition,
-        value,
-        unit: str,
-        a_better: str = "higher",
-        kind: str = "better",
-    ) -> None:
-        """kind: `better` (A beats B: A better and p < 0.05) or `as good` (A not significantly worse)."""
-        ga, gb = (seed_groups(self.records, n, condition, value) for n in (a, b))
-        if not ga or not gb:
-            return
-        va, vb = np.concatenate(ga), np.concatenate(gb)
-        ma, mb = np.nanmean(va), np.nanmean(vb)
-        (la, ha), (lb, hb) = metrics.seed_bootstrap_ci(ga), metrics.seed_bootstrap_ci(gb)
-        p = metrics.permutation_p(va, vb)
-        a_ahead = ma > mb if a_better == "higher" else ma < mb
-        ok = (a_ahead and p < 0.05) if kind == "better" else (a_ahead or p >= 0.05)
-        evidence = (
-            f"{a} {ma:.3g} [{la:.3g}, {ha:.3g}] vs {b} {mb:.3g} [{lb:.3g}, {hb:.3g}] {unit} "
-            f"({len(ga)} vs {len(gb)} seeds, {len(va)} vs {len(vb)} episodes)"
-        )
-        contradicted = ma != mb and not a_ahead and p < 0.05
-        self.add(claim, protocol, split, evidence, ma, mb, p, ok, contradicted)
-
-    def add(
-        self,
-        claim: str,
-        protocol: str,
-        split: str,
-        evidence: str,
-        a: float,
-        b: float,
-        p: float,
-        supported: bool | None,
-        contradicted: bool = False,
-    ) -> None:
-        verdict = (
-            "untestable"
-            if supported is None
-            else "supported"
-            if supported
-            else "contradicted"
-            if contradicted
-            else "not supported"
-        )
-        self.rows.append(
-            {
-                "claim": claim,
-                "protocol": protocol,
-                "split": split,
-                "a": float(a),
-                "b": float(b),
-                "p": float(p),
-                "verdict": verdict,
-                "evidence": evidence,
-            }
-        )
-
-    def gate(self) -> None:
-        """A data-efficiency verdict is untestable where the premise does not hold on its protocol and split."""
-        premise = {(r["protocol"], r["split"]): r["verdict"] for r in self.rows if r["claim"] == "premise"}
-        for r in self.rows:
-            held = premise.get((r["protocol"], r["split"]))
-            if r["claim"] in GATED_ON_PREMISE and held != "supported":
-                r["evidence"] += (
-                    f"; untestable: the premise is {held or 'not measured'} here ({r['verdict']} otherwise)"
-                )
-                r["verdict"] = "untestable"
-
-    def table(self) -> pd.DataFrame:
-        """The rows grouped by claim in CLAIMS' order, with their statements."""
-        order = list(CLAIMS)
-        return pd.DataFrame(sorted(self.rows, key=lambda r: order.index(r["claim"])))
-
-
 @dataclass
 class _Inputs:
     """What the report is made of: the study, its records (the paper's protocol keyed by split, the stress
@@ -150,6 +41,8 @@ class _Inputs:
     study: Study
     records: dict
     scores: pd.DataFrame | None
+    curves: dict | None = None
+    """Closed-loop curve episode lengths keyed (name, seed, step) (hmg.study.curves)."""
 
     @cached_property
     def present(self) -> list[str]:
@@ -166,10 +59,11 @@ class _Inputs:
         return self.scores is not None and {"HMG", "MoCapAct-Large"} <= set(self.scores["model"])
 
 
-def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None) -> str:
+def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None, curves: dict | None = None) -> str:
     """Write `REPORT.md` and `claims.csv` into the study's figures; returns the report's text. `scores` is
-    the motion-prediction table of `evaluation.prediction_scores_table` (validation)."""
-    x = _Inputs(study, records, scores)
+    the motion-prediction table of `evaluation.prediction_scores_table` (validation), `curves` the
+    closed-loop curves' episode lengths (`curves.evaluate_curves`)."""
+    x = _Inputs(study, records, scores, curves)
     claims = _claims(x).table()
     if len(claims):
         write_text(
@@ -182,6 +76,7 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         *_scale(x),
         *_paper_protocol(x),
         *_scaling(x),
+        *_curves(x, claims),
         *_stress_protocol(x, claims),
         *_prediction_scores(x),
         "## The paper's claims, and ours",
@@ -189,7 +84,8 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         '*supported*: the direction the claim states and p < 0.05 (for "about as long" and "at least as good": '
         "not significantly worse); *contradicted*: the opposite direction with p < 0.05; *not supported*: no "
         "significant difference, or a saturated protocol; *untestable*: the comparison cannot tell here (a "
-        "data-efficiency claim where the premise does not hold on the same protocol and split). `a` and `b` are "
+        "data-efficiency claim where the premise does not hold on the same protocol and split, or where a side "
+        "was not trained to its best: a seed that ran to its step cap). `a` and `b` are "
         "the two sides' values (`claims.csv`).",
         "",
         _claims_markdown(claims) if len(claims) else "(no claims could be tested)",
@@ -216,9 +112,11 @@ def _introduction(x: _Inputs) -> list[str]:
         "",
         "Generated by the pipeline from its own runs. The paper's values are for the real MoCapAct data (about "
         "520 k rollouts), a 57 M-parameter GPT and 63 validation clips; ours for this scale's own data and model, "
-        f"listed below. Training seeds: {list(cfg.seeds)} for HMG, MoCapAct-Large and MoCapAct-Small, "
-        f"{list(cfg.ablation_seeds)} for the other sizes of the scaling curve (HMG on ¼ and ½ of Small among "
-        "them) and for the memoryless baseline; one pretraining run serves every fine-tuning seed. All models see "
+        f"listed below. Training seeds: {list(cfg.seeds)} for HMG and MoCapAct-Small, "
+        f"{list(x.study.seeds_of('MoCapAct-Large'))} for MoCapAct-Large, {list(cfg.ablation_seeds)} for the other "
+        "sizes of the scaling curve (HMG on ¼ and ½ of Small among them) and for the memoryless baseline; "
+        f"pretraining runs {list(cfg.pretrain_seeds)}, fine-tuning seed s starting from run s mod "
+        f"{len(cfg.pretrain_seeds)}. All models see "
         "the same prompts (paired episodes). Intervals are 95 % bootstrap intervals that resample training seeds, "
         "then episodes; p-values are two-sided permutation tests over the pooled episodes.",
         "",
@@ -255,19 +153,15 @@ def _release_protocol(x: _Inputs) -> list[str]:
 
 def _premise(x: _Inputs, claims: pd.DataFrame) -> list[str]:
     """The report opens with the premise: without it no comparison with MoCapAct-Small speaks to data efficiency."""
-    budget = x.study.params.budget
-    rule = (
-        f"Every model trains under the paper's budget rule: pretraining and each from-scratch run N = {budget} "
-        f"optimiser steps, fine-tuning N/5 = {budget_steps(budget, 'finetune')} (the paper: 2 M and 400 K). "
-        if budget is not None
-        else "This scale sets each regime's steps itself (no train.budget). "
-    )
+    rule = (training_rule(x.study) or "This scale sets each regime's steps itself (no train.budget).") + " "
+    trained = [convergence(x.study, n) for n in MODELS if n in x.present]
     rows = claims[claims["claim"] == "premise"] if len(claims) else claims
     return [
         "## The premise: does ten times the data help a model trained from scratch?",
         "",
         rule + "Only where MoCapAct-Large outlasts MoCapAct-Small can a comparison of HMG with MoCapAct-Small say "
-        "anything about data efficiency; elsewhere those verdicts are *untestable*.",
+        "anything about data efficiency; elsewhere those verdicts are *untestable*. So are they where a side was "
+        "not trained to its best. Trained to their best: " + "; ".join(trained) + ".",
         "",
         _markdown(rows[["protocol", "split", "evidence", "p", "verdict"]]) if len(rows) else "(not measured)",
         "",
@@ -531,18 +425,10 @@ def _claims(x: _Inputs) -> Claims:
             max(p_small.values()),
             all(lo < mean[n] <= hi for n in ("HMG-quarter", "HMG-half")),
         )
-    if "MoCapAct-Small" in present:
-        beyond = np.mean(metrics.seconds(pooled(records, "MoCapAct-Small", "val")) > 5.0)
-        claims.add(
-            "small_fails_beyond_5s",
-            "paper",
-            "val",
-            f"{beyond:.0%} of its episodes last longer than 5 s (cap {cap:g} s)",
-            beyond,
-            0.5,
-            np.nan,
-            beyond < 0.5 if cap > 5.0 else None,
-        )
+    verdicts.small_beyond_5s(claims, records, cap)
+    verdicts.scratch_trend(claims, x.study, records)
+    if x.curves:
+        verdicts.quicker_claims(claims, x.study, x.curves)
     if x.scores_compare:
         scores = x.scores.set_index("model")
         by_model = {n: pooled(records, n, "val") for n in ("HMG", "MoCapAct-Large")}
@@ -597,4 +483,25 @@ def _claims(x: _Inputs) -> Claims:
             "context_robust", "push", "all", "MoCapAct-Large", "Memoryless-Large", pushes, standing, "standing"
         )
     claims.gate()
+    verdicts.gate_on_convergence(claims, x.study)
     return claims
+
+
+def _curves(x: _Inputs, claims: pd.DataFrame) -> list[str]:
+    """The closed-loop learning curves, the quicker claim and the paper's rule as a second reading."""
+    if not x.curves:
+        return []
+    rows = claims[claims["claim"] == "quicker"] if len(claims) else claims
+    return [
+        "## Closed-loop learning curves: does HMG learn to control quicker?",
+        "",
+        "![closed-loop curves](closed_loop_curves.png)",
+        "",
+        "The paper's protocol on the validation behaviours at each run's log-spaced snapshots and at its best "
+        "checkpoint (`closed_loop_curves.csv`); a run that stopped early keeps its best model from then on.",
+        "",
+        _markdown(rows[["protocol", "evidence", "p", "verdict"]]) if len(rows) else "(not measured)",
+        "",
+        verdicts.paper_rule_reading(x.study, x.curves),
+        "",
+    ]

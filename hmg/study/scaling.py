@@ -1,7 +1,8 @@
 """The data-scaling curve and the data worth of pretraining.
 
 Every size is a nested subset of Large: its first r rollouts per snippet (start- and random-start ones in
-proportion), trained from scratch at the budget N, or fine-tuned from the one pretraining run at N/5.
+proportion; below one, the first rollout of a share of the snippets), trained from scratch or fine-tuned
+from the pretraining runs.
 The data worth of pretraining is the from-scratch data that reaches the fine-tuned model's mean episode
 length, read off the scratch curve (linear in log transitions), as a multiple of the fine-tuning set.
 """
@@ -15,7 +16,7 @@ from matplotlib.ticker import NullFormatter
 
 from hmg.evaluate import metrics
 from hmg.io import save_figure, save_table
-from hmg.mocapact.dataset import describe, read_split
+from hmg.mocapact.dataset import describe, kept_episodes, read_split
 from hmg.study.evaluation import interval, seed_groups
 from hmg.study.study import ModelSpec, Study
 
@@ -27,7 +28,8 @@ def transitions(study: Study, spec: ModelSpec) -> int:
     """Transitions (control steps) of a model's training set."""
     data_dir = study.paths.dataset(spec.data)
     infos = describe(data_dir, read_split(data_dir, "train"), check_episodes=False)
-    return sum(s.lengths[i] for c in infos for s in c.snippets for i in s.episodes(spec.fraction))
+    snippets = [s for c in infos for s in c.snippets]
+    return sum(s.lengths[i] for s, kept in zip(snippets, kept_episodes(snippets, spec.fraction)) for i in kept)
 
 
 def scaling_names(study: Study) -> list[str]:
@@ -77,8 +79,8 @@ def scaling_table(study: Study, records: dict) -> pd.DataFrame:
         study.figures,
         "scaling",
         f"Data scaling, scale `{study.scale}`: mean episode length (s) against the training set, nested subsets of "
-        "Large by rollouts per snippet, from scratch at the budget N and fine-tuned from the pretraining run at "
-        "N/5; 95 % intervals over training seeds, then episodes. The paper has three points (Small, Large, HMG).",
+        "Large by rollouts per snippet, from scratch and fine-tuned from the pretraining runs (steps: the models "
+        "table); 95 % intervals over training seeds, then episodes. The paper has three points (Small, Large, HMG).",
     )
     save_figure(scaling_figure(study, table), study.figures, "scaling")
     return table
@@ -99,7 +101,7 @@ def scaling_figure(study: Study, table: pd.DataFrame):
                 yerr=[rows.mean_length_s - rows.low, rows.high - rows.mean_length_s],
                 fmt=style,
                 capsize=3,
-                label="from scratch (N steps)" if regime == "scratch" else "pretrained, fine-tuned (N/5)",
+                label="from scratch" if regime == "scratch" else "pretrained, fine-tuned",
             )
             for r in rows.itertuples():
                 ax.annotate(
@@ -152,16 +154,21 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
         for _ in range(RESAMPLES):
             curve = np.array([metrics.seed_resample(g, rng).mean() for g in scratch_groups])
             draws.append(np.exp(crossing(log_n, curve, metrics.seed_resample(groups, rng).mean())[0]) / n_ft)
-        low, high = np.percentile(draws, [2.5, 97.5])
+        # beyond the curve's ends the multiplier is a bound, the end of the curve, with no interval
+        low, high = np.percentile(draws, [2.5, 97.5]) if relation == "=" else (np.nan, np.nan)
+        multiplier = float(np.exp(at) / n_ft)
         rows.append(
             {
                 "model": name,
                 "fraction": study.rollouts_of(study.models[name]) / small,
                 "transitions": n_ft,
                 "relation": relation,
-                "multiplier": float(np.exp(at) / n_ft),
+                "multiplier": multiplier,
                 "low": float(low),
                 "high": float(high),
+                "reads": f"{multiplier:.3g}x [{low:.3g}, {high:.3g}]"
+                if relation == "="
+                else f"{relation} {multiplier:.3g}x",
             }
         )
     table = pd.DataFrame(rows)
@@ -172,7 +179,9 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
         f"The data worth of pretraining, scale `{study.scale}`: the from-scratch training set that lasts as long as "
         "each fine-tuned model on the validation behaviours (the paper's protocol), interpolated on the scratch "
         "curve in log transitions, as a multiple of the fine-tuning set (`fraction`: its share of Small). "
-        "relation `>`: the fine-tuned model outlasts the largest scratch size, so the multiplier is a lower bound; "
-        "`<`: it falls short of the smallest. 95 % bootstrap over seeds, then episodes.",
+        "relation `>`: the fine-tuned model outlasts the largest scratch size, so the multiplier is a lower bound "
+        "(the largest size over the fine-tuning set), with no interval; `<`: it falls short of the smallest, an "
+        "upper bound. `=`: inside the curve, with a 95 % bootstrap interval of the crossing (seeds, then episodes, "
+        "of every model of the comparison).",
     )
     return table

@@ -81,12 +81,13 @@ class Study:
             for r in sizes:
                 spec = self.sized(regime, r)
                 if spec not in out.values():
-                    out[f"{'Scratch' if regime == 'scratch' else 'HMG'}-{r}"] = spec
+                    out[f"{'Scratch' if regime == 'scratch' else 'HMG'}-{r:g}"] = spec
         return out
 
-    def sized(self, regime: str, rollouts: int) -> ModelSpec:
+    def sized(self, regime: str, rollouts: float) -> ModelSpec:
         """The model trained on the first `rollouts` rollouts per snippet (start and random-start ones in
-        proportion): a share of Small where Small holds that many, else of Large (Small is nested in Large)."""
+        proportion; below one, the first rollout of a share of the snippets): a share of Small where Small
+        holds that many, else of Large (Small is nested in Large)."""
         small, large = (self.rollouts_per_snippet(s) for s in ("small", "large"))
         if not 0 < rollouts <= large:
             raise ValueError(f"study: {rollouts} rollouts per snippet, expected 1 to Large's {large}")
@@ -102,9 +103,9 @@ class Study:
         `make data MOCAPACT=DIR`'s links."""
         return collect.is_linked(self.paths, self.params.data)
 
-    def rollouts_of(self, spec: ModelSpec) -> int:
-        """Rollouts per snippet of a model's training set."""
-        return round(spec.fraction * self.rollouts_per_snippet(spec.data))
+    def rollouts_of(self, spec: ModelSpec) -> float:
+        """Rollouts per snippet of a model's training set (below one: a share of the snippets)."""
+        return round(spec.fraction * self.rollouts_per_snippet(spec.data), 9)
 
     def rollouts_per_snippet(self, name: str) -> int:
         """S + R of a set: the params' for the embedded data, the files' own for linked MoCapAct data (the
@@ -137,9 +138,28 @@ class Study:
             and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)
         ):
             raise ValueError(f"seeds: {seeds!r}, expected a list of training seeds >= 0, e.g. -y 'seeds: [0, 1]'")
-        if name in MAIN:
-            return tuple(seeds) if seeds is not None else self.config.seeds
-        return self.config.ablation_seeds
+        if name in MAIN and seeds is not None:
+            return tuple(seeds)
+        if name == "MoCapAct-Large":
+            return self.config.large_seeds or self.config.seeds
+        return self.config.seeds if name in MAIN else self.config.ablation_seeds
+
+    def pretraining_of(self, seed: int) -> int:
+        """The pretraining run (its seed) that fine-tuning seed `seed` starts from."""
+        runs = self.config.pretrain_seeds
+        return runs[seed % len(runs)]
+
+    def pretraining_seeds(self, names=None, seeds=None) -> tuple[int, ...]:
+        """The pretraining runs that the fine-tuned models of `names` start from (None: all of them)."""
+        if names is None:
+            return self.config.pretrain_seeds
+        used = {
+            self.pretraining_of(s)
+            for n in names
+            if self.models[n].regime == "finetune"
+            for s in self.seeds_of(n, seeds)
+        }
+        return tuple(s for s in self.config.pretrain_seeds if s in used)
 
     def run_dir(self, spec: ModelSpec, seed: int) -> Path:
         return self.paths.models / run_name(spec.regime, spec.data, spec.fraction, spec.context, seed)
@@ -151,7 +171,7 @@ class Study:
         if spec.context is not None:
             overrides["context"] = spec.context
         if spec.regime == "finetune":
-            overrides["init"] = str(self.run_dir(PRETRAIN, 0))
+            overrides["init"] = str(self.run_dir(PRETRAIN, self.pretraining_of(seed)))
         return self.params.train_config(spec.regime, **overrides)
 
     def clips(self, splits) -> dict[str, int]:

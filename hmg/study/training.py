@@ -6,18 +6,20 @@ import json
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
 from hmg.config import (
     budget_steps,
 )
-from hmg.io import save_figure, save_table
+from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.train import train
 from hmg.processes import die_with_parent
 from hmg.study import plots
 from hmg.study.fingerprint import training_fingerprint
 from hmg.study.study import PRETRAIN, ModelSpec, Study
+from hmg.study.watch import watch_training
 
 
 # -- 02, 03, 04 training ------------------------------------------------------------------------------------
@@ -26,75 +28,95 @@ def train_model(study: Study, spec: ModelSpec, seed: int = 0, progress: bool = T
     return train(study.train_config(spec, seed), study.run_dir(spec, seed), study.paths, progress)
 
 
+def train_pretraining(study: Study, seeds=None, progress: bool = True) -> list[dict]:
+    """The pretraining runs (`study.pretrain_seeds`, or `seeds`), `study.jobs` at a time."""
+    seeds = study.pretraining_seeds() if seeds is None else tuple(seeds)
+    runs = [(PRETRAIN, s) for s in seeds]
+    return _train_runs(study, runs, progress, "pretraining runs")
+
+
 def train_models(study: Study, names, seeds=None, progress: bool = True) -> list[dict]:
-    """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (the pretraining
-    run first where a fine-tuned model needs it). Finished runs are only read."""
+    """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (first the
+    pretraining runs that the fine-tuned models start from). Finished runs are only read."""
     jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
-    if any(study.models[n].regime == "finetune" for n, _ in jobs):
-        train_model(study, PRETRAIN, 0, progress)
-    parallel = study.config.jobs
-    run_bars = progress and parallel <= 1  # parallel runs: one bar over the runs instead
-    results = in_parallel(
-        train_model,
-        [(study, study.models[n], s, run_bars) for n, s in jobs],
-        parallel,
-        f"training runs ({parallel} at a time)",
-        progress,
-    )
+    pretraining = study.pretraining_seeds(names, seeds)
+    if pretraining:
+        train_pretraining(study, pretraining, progress)
+    results = _train_runs(study, [(study.models[n], s) for n, s in jobs], progress, "training runs")
     return [{"model": n, "seed": s, **r} for (n, s), r in zip(jobs, results)]
 
 
-def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: bool = True) -> list:
-    """fn(*args) for each args, `jobs` processes at a time (in this process for jobs <= 1), in order."""
+def _train_runs(study: Study, runs: list[tuple[ModelSpec, int]], progress: bool, desc: str) -> list[dict]:
+    parallel = study.config.jobs
+    caps = {study.run_dir(spec, s): study.train_config(spec, s).steps for spec, s in runs}
+    return in_parallel(
+        train_model,
+        [(study, spec, s, progress and parallel <= 1) for spec, s in runs],  # parallel: one bar over the runs
+        parallel,
+        f"{desc} ({parallel} at a time)",
+        progress,
+        watch=caps,
+    )
+
+
+def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: bool = True, watch=None) -> list:
+    """fn(*args) for each args, `jobs` processes at a time (in this process for jobs <= 1), in order.
+    `watch` (training run directory -> step cap): status lines while they train (hmg.study.watch)."""
     if jobs <= 1:
         return [fn(*args) for args in tqdm(arg_tuples, desc=desc, disable=not progress)]
     # spawn, not fork: a forked child would inherit the parent's torch thread pool
     with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), **die_with_parent()) as pool:
         futures = [pool.submit(fn, *args) for args in arg_tuples]
+        if watch and not progress:
+            watch_training(futures, watch, jobs)
         return [f.result() for f in tqdm(futures, desc=desc, disable=not progress)]
 
 
 def models_table(study: Study, names, seeds=None, table_name: str = "models") -> pd.DataFrame:
     """The "Models used for evaluation" table (`<table_name>.*`), from the runs' own configurations and records."""
     rows, runs = [], {}
-    for name, spec in [("pretrain", PRETRAIN), *((n, study.models[n]) for n in names)]:
-        for seed in (0,) if name == "pretrain" else study.seeds_of(name, seeds):
-            d = study.run_dir(spec, seed)
-            runs[d.name] = d
-            config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
-            train_config = config["train"]
-            rows.append(
-                {
-                    "model": name,
-                    "seed": seed,
-                    "regime": spec.regime,
-                    "data": f"{spec.data} x {spec.fraction:g}",
-                    "context": config["model"]["block_size"],
-                    "lr": train_config["lr"],
-                    "dropout": config["model"]["dropout"],
-                    "rollouts per snippet": study.rollouts_of(spec),
-                    "training windows": config["train_windows"],
-                    "parameters": record["parameters"],
-                    "steps": record["steps"],
-                    "epochs": record["steps"] * train_config["batch_size"] / config["train_windows"],
-                    "best val MSE": record["best_val_mse"],
-                    "training time (min)": record["wall_s"] / 60,
-                }
-            )
+    pretraining = [("pretrain", PRETRAIN, s) for s in study.pretraining_seeds()]
+    for name, spec, seed in [*pretraining, *((n, study.models[n], s) for n in names for s in study.seeds_of(n, seeds))]:
+        d = study.run_dir(spec, seed)
+        runs[d.name] = d
+        config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
+        train_config, windows = config["train"], config["train_windows"]
+        epochs = lambda steps: steps * train_config["batch_size"] / windows  # noqa: E731 - passes over its own windows
+        log = read_jsonl(d / "log.jsonl")
+        rows.append(
+            {
+                "model": name,
+                "seed": seed,
+                "regime": spec.regime,
+                "data": f"{spec.data} x {spec.fraction:g}",
+                "pretraining": f"s{study.pretraining_of(seed)}" if spec.regime == "finetune" else "",
+                "context": config["model"]["block_size"],
+                "lr": train_config["lr"],
+                "warmup": train_config["warmup"],
+                "schedule": train_config["schedule"],
+                "rollouts per snippet": study.rollouts_of(spec),
+                "training windows": windows,
+                "parameters": record["parameters"],
+                "step cap": train_config["steps"],
+                "steps": record["steps"],
+                "steps to best": record["best_step"],
+                "epochs to best": epochs(record["best_step"]),
+                "stopped": record.get("stopped", "cap"),
+                "best val MSE": record["best_val_mse"],
+                "train MSE at the end": float(np.mean([e["train_mse"] for e in log[-5:]])),
+                "training time (min)": record["wall_s"] / 60,
+            }
+        )
     table = pd.DataFrame(rows)
-    budget = study.params.budget
-    rule = (
-        f"The budget rule: pretraining and every from-scratch run take N = {budget} optimiser steps, fine-tuning "
-        f"N/5 = {budget_steps(budget, 'finetune')}; epochs are passes over each run's own training windows. "
-        if budget is not None
-        else ""
-    )
     save_table(
         table,
         study.figures,
         table_name,
-        f"Models used for evaluation, scale `{study.scale}`. {rule}The paper: 57 M parameters, N = 2 M steps of "
-        "batch 256 (52 h of pretraining) and 400 K of fine-tuning (12 h) on GPUs.",
+        f"Models used for evaluation, scale `{study.scale}`. {training_rule(study)} `stopped`: `patience` where the "
+        "validation MSE stopped improving before the step cap, `cap` where the run ran to its cap; the best "
+        "checkpoint (`steps to best`) is the one evaluated. Epochs are passes over each run's own training windows. "
+        "The paper: 57 M parameters, N = 2 M steps of batch 256 (52 h of pretraining) and 400 K of fine-tuning "
+        "(12 h) on GPUs, lr 3e-6 from scratch and 3e-7 to fine-tune, constant.",
     )
     save_table(
         training_fingerprint(runs),
@@ -105,16 +127,37 @@ def models_table(study: Study, names, seeds=None, table_name: str = "models") ->
     return table
 
 
+def training_rule(study: Study) -> str:
+    """The scale's step rule in words."""
+    params, budget = study.params, study.params.budget
+    small = params.train.get("small_data", {})
+    patience = params.train_config("scratch", data="small").patience
+    if budget is None:
+        return ""
+    if small:
+        return (
+            f"Pretraining and the runs on Large take at most N = {budget} optimiser steps; every run on Small or a "
+            f"share of it at most {params.train_config('scratch', data='small').steps}, stopped {patience} "
+            "validations after its best."
+        )
+    return (
+        f"The paper's budget rule: pretraining and every from-scratch run take N = {budget} optimiser steps, "
+        f"fine-tuning N/5 = {budget_steps(budget, 'finetune')}."
+    )
+
+
 def pretraining_curve(study: Study):
     """The pretraining run's learning curve (`pretraining_curve.png`)."""
-    fig = plots.learning_curves({"pretrain (Large observations)": study.run_dir(PRETRAIN, 0)})
+    fig = plots.learning_curves(
+        {f"pretrain s{s} (Large observations)": study.run_dir(PRETRAIN, s) for s in study.pretraining_seeds()}
+    )
     save_figure(fig, study.figures, "pretraining_curve")
     return fig
 
 
 def learning_curves_figure(study: Study, names, seed: int = 0):
     runs_by_label = {
-        "pretrain (Large observations)": study.run_dir(PRETRAIN, 0),
+        "pretrain (Large observations)": study.run_dir(PRETRAIN, study.pretraining_of(seed)),
         **{n: study.run_dir(study.models[n], seed) for n in names},
     }
     fig = plots.learning_curves(runs_by_label)
