@@ -595,10 +595,11 @@ def load_params(scale_or_path: str) -> Params:
             )
     params = Params(scale=scale, path=str(path), train=train, budget=budget)
     for regime in REGIMES:  # ranges now, not when a run starts; a fine-tuning run's init comes at run time
-        for data in ("large", "small"):
+        for data in ("large", "small") if "small_data" in train else ("large",):
             values = {"init": "(at run time)"} if regime == "finetune" else {}
             values |= {**params._regime_values(regime, data), "data": data, "regime": regime}
-            build_config(TrainConfig, values, f"{path}: train.common + train.{regime} (on {data})")
+            extra = " + train.small_data" if data == "small" else ""
+            build_config(TrainConfig, values, f"{path}: train.common + train.{regime}{extra}")
     return dataclasses.replace(
         params,
         data=build_config(DataConfig, section("data"), f"{path}: data"),

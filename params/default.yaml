@@ -22,18 +22,18 @@ data:
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 (`make calibrate`, figures/calibration.md).
-# Every run: linear warm-up, then a constant rate, validated every 100 steps; it stops 4 validations after its
-# best (early stopping) and its best checkpoint is the one evaluated. Pretraining and the runs on Large stop at
+# Every run: linear warm-up, then a constant rate, validated every 50 steps on 1024 fixed windows; it stops 4
+# validations after its best (early stopping) and its best checkpoint is the one evaluated. Pretraining and the runs on Large stop at
 # N = train.budget at the latest (the largest N whose study fits the 90-min `make`); the runs on Small or a share
 # of it (HMG, MoCapAct-Small and their sizes, train.small_data) at a cap they do not reach. Each run keeps its
-# weights at steps 25 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time, 1 thread each.
+# weights at steps 50 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time, 1 thread each.
 train:
-  budget: 1000
+  budget: 600             # `make calibrate` (figures/calibration_budget.md): the largest N whose training fits 50 min
   common: {preset: micro, dropout: 0.0, batch_size: 64, lr: 1.0e-3, schedule: constant, warmup: 100,
-           weight_decay: 0.1, val_interval: 100, val_windows: 2048, patience: 4, snapshot_from: 25,
+           weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, snapshot_from: 50,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
   pretrain: {data: large}
-  finetune: {data: small, lr: 1.0e-3, warmup: 100, freeze: none}
+  finetune: {data: small, lr: 1.0e-3, warmup: 100, freeze: none}   # calibrated: best validation MSE (paper: 3e-7)
   scratch: {data: large}                    # Large, Small, the memoryless model and the scaling curve
   small_data: {steps: 4000}
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
@@ -48,7 +48,7 @@ study:
   jobs: 2
   train_prompts: 1          # 30 training behaviours x 1 prompt x 5 seeds = 150 episodes per model
   val_prompts: 4            # 12 validation behaviours x 4 prompts x 5 seeds = 240 episodes per model
-  curve_prompts: 2          # the closed-loop curves: 24 episodes per checkpoint
+  curve_prompts: 1          # the closed-loop curves: 12 episodes per checkpoint and seed
   pushes: [10, 20, 30]      # N·s on the pelvis (70 kg: 0.14-0.43 m/s); the expert stands 77 % at 20
   push_seconds: 3.0
   long_seconds: 60.0
@@ -63,8 +63,8 @@ study:
 calibration:
   jobs: 2
   seed: 100
-  budgets: [1000]
-  minutes: 90
+  budgets: [600, 800, 1000, 1200]
+  minutes: 50               # the study's training, of the 90-min `make` (data about 12, evaluation about 20)
   push: 20.0
   prompts: 2
   points:

@@ -91,14 +91,26 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     assert "stepping share of transitions" in (figures / "datasets.md").read_text()
     # The study in the paper's regime: the report opens with the premise, under the budget rule.
     assert report.index("## The premise") < report.index("## Scale") < report.index("## The paper's protocol")
-    assert "N = 60 optimiser steps, fine-tuning N/5 = 12" in report
+    assert "at most N = 60 optimiser steps; every run on Small or a share of it at most 80" in report
+    assert "## Closed-loop learning curves" in report and (figures / "closed_loop_curves.csv").exists()
     models = pd.read_csv(figures / "models.csv")
-    assert set(models[models.regime == "scratch"].steps) == {60} and set(models[models.regime == "finetune"].steps) == {
-        12
-    }
-    assert (models.epochs > 0).all()
+    on_large = models[models.data.str.startswith("large")]
+    assert set(on_large["step cap"]) == {60} and set(models[models.regime == "finetune"]["step cap"]) == {80}
+    assert (models.steps <= models["step cap"]).all() and set(models.stopped) <= {"patience", "cap"}
+    capped = models[models.stopped == "cap"]
+    assert (capped.steps == capped["step cap"]).all()  # a run that stops by patience may do so at its cap
+    assert (models["steps to best"] <= models.steps).all() and (models["epochs to best"] > 0).all()
+    assert list(models[models.model == "HMG"].pretraining) == ["s0", "s1"]
+    curves = pd.read_csv(figures / "closed_loop_curves.csv")
+    assert list(curves.columns) == [
+        "model", "seed", "step", "samples", "epochs", "val_mse", "mean_length_s", "low", "high"
+    ]  # fmt: skip
+    assert set(curves.model) == {"HMG", "MoCapAct-Small", "MoCapAct-Large"} and curves.val_mse.notna().all()
+    assert (curves.groupby(["model", "seed"]).size() >= 4).all()
     sizes = pd.read_csv(figures / "models_scaling.csv")
-    assert set(sizes.model) == {"pretrain", "Scratch-1", "MoCapAct-Small", "MoCapAct-Large", "HMG-half", "HMG"}
+    assert set(sizes.model) == {
+        "pretrain", "Scratch-0.5", "Scratch-1", "MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG"
+    }  # fmt: skip
     scaling = pd.read_csv(figures / "scaling.csv")
     assert list(scaling.columns[:1]) == ["regime"] and {
         "rollouts_per_snippet",
@@ -113,15 +125,20 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     } <= set(scaling.columns)
     assert set(scaling.protocol) == {"paper", "push", "noise"} and set(scaling.regime) == {"scratch", "finetune"}
     paper = scaling[(scaling.protocol == "paper") & (scaling.regime == "scratch")].sort_values("rollouts_per_snippet")
-    assert list(paper.rollouts_per_snippet) == [1, 2, 4] and paper.transitions.is_monotonic_increasing
+    assert list(paper.rollouts_per_snippet) == [0.5, 1, 2, 4] and paper.transitions.is_monotonic_increasing
     assert (scaling.low <= scaling.mean_length_s).all() and (scaling.mean_length_s <= scaling.high).all()
     worth = pd.read_csv(figures / "data_worth.csv")
-    assert {"fraction", "transitions", "multiplier", "low", "high"} <= set(worth.columns) and len(worth) == 2
+    assert {"fraction", "transitions", "multiplier", "low", "high", "reads"} <= set(worth.columns) and len(worth) == 3
     assert set(worth.relation) <= {"=", "<", ">"} and (worth.multiplier > 0).all()
+    inside = worth.relation == "="
+    assert worth[~inside].low.isna().all() and (worth[inside].low <= worth[inside].high).all()  # a bound: no interval
     claims = pd.read_csv(figures / "claims.csv")
     assert list(claims.columns) == ["claim", "protocol", "split", "a", "b", "p", "verdict"]
     assert {"premise", "data_efficiency", "as_long_as_large", "context_matters"} <= set(claims.claim)
-    assert set(claims.protocol) <= {"paper", "push", "noise", "continuation", "scores"}
+    assert set(claims.protocol) <= {
+        "paper", "push", "noise", "continuation", "scores", "curves (fine-tuning)", "curves (with pretraining)"
+    }  # fmt: skip
+    assert {"quicker", "more_data_helps_scratch", "small_fails_beyond_5s"} <= set(claims.claim)
     assert set(claims.verdict) <= {"supported", "contradicted", "not supported", "untestable"}
     premise = claims[claims.claim == "premise"].set_index(["protocol", "split"]).verdict
     for row in claims[claims.claim == "data_efficiency"].itertuples():

@@ -60,8 +60,10 @@ def test_the_budget_rule_sets_every_regimes_steps():
     params = load_params("smoke")
     assert params.budget == 60
     steps = {r: params.train_config(r, init="x" if r == "finetune" else None).steps for r in REGIMES}
-    assert steps == {"pretrain": 60, "scratch": 60, "finetune": 12}
-    assert load_params("paper").train_config("finetune", init="x").steps == 400_000
+    assert steps == {"pretrain": 60, "scratch": 60, "finetune": 80}  # fine-tuning is on Small: small_data's cap
+    assert params.train_config("scratch", data="small").steps == 80 and params.train_config("scratch").patience == 2
+    assert load_params("paper").train_config("finetune", init="x").steps == 400_000  # the paper's rule, N/5
+    assert load_params("paper").train_config("scratch", data="small").steps == 2_000_000
 
 
 def test_seeds_per_model():
@@ -173,5 +175,7 @@ def test_the_status_line_names_each_running_run_its_step_and_the_time_left(tmp_p
         )
     )
     line = training_line({done: 100, running: 1000, queued: 1000}, jobs=2)
-    assert line.startswith("training: 1 of 3 runs done, 1 running, 1 queued, at most 2 min left")  # 1800 steps at 0.1 s, 2 jobs
+    assert line.startswith(
+        "training: 1 of 3 runs done, 1 running, 1 queued, at most 2 min left"
+    )  # 1800 steps at 0.1 s, 2 jobs
     assert "running step 200/1000, best val 0.5 at 100" in line

@@ -83,7 +83,7 @@ def test_three_regimes(tiny_runs, tmp_path):
 def test_killed_run_resumes_to_the_same_weights(tiny_runs, tmp_path):
     paths, _ = tiny_runs
     cmd = [sys.executable, *"-m hmg train scratch --scale smoke --runs".split(), str(paths.root.parent), *TINY]
-    cmd += "--steps 400 --dropout 0.1 --data large".split()
+    cmd += "--steps 400 --dropout 0.1 --data large --patience 0".split()  # every step, no early stop
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([*cmd, "--out", str(tmp_path / "whole")], check=True, env=env, capture_output=True)
     killed = tmp_path / "killed"
