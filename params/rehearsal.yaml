@@ -18,7 +18,7 @@ train:
   scratch: {data: large}
 rollout: {episodes_per_clip: 1, max_steps: 500, dropout: true, batch_size: 8, workers: 2}
 study: {seeds: [0], ablation_seeds: [0], jobs: 1, train_prompts: 1, val_prompts: 1, pushes: [20],
-        push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6,
+        curve_prompts: 1, push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6,
         scaling_rollouts: [1, 2, 4], finetune_rollouts: [1, 2],
         gain_windows: 8}          # 56 backward passes of the 57 M GPT per model: 8 windows, not 256
 calibration:

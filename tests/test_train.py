@@ -126,6 +126,18 @@ def test_two_processes_match_one_with_the_same_global_batch(tiny_runs, tmp_path)
     assert_same_weights(
         weights(tmp_path / "one" / "last.pt"), weights(tmp_path / "two" / "last.pt"), atol=1e-5, rtol=1e-4
     )
+    # Early stopping: rank 0's validation decides, and every process stops at its step.
+    early = [*args[:-4], *"--steps 200 --data small --fraction 0.5 --patience 1 --val-interval 5".split()]
+    out = subprocess.run(
+        [torchrun, "--standalone", "--nproc_per_node=2", *early, "--out", str(tmp_path / "two-early")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]  # no process waits for one that stopped
+    two = json.loads((tmp_path / "two-early" / "record.json").read_text())
+    assert two["stopped"] == "patience" and two["steps"] < 200 and two["steps"] - two["best_step"] >= 5
 
 
 @pytest.mark.skipif(

@@ -389,6 +389,10 @@ class Run:
                 if world.main and val < self.best[0]:
                     self.best = (val, step)
                     self.checkpoint(self.out / "best.pt")
+                if world.size > 1:  # every process stops early at the same step: rank 0's best decides
+                    shared = [self.best]
+                    dist.broadcast_object_list(shared, src=0)
+                    self.best = tuple(shared[0])
                 if is_snapshot(cfg, step):
                     self.checkpoint(snapshot_path(self.out, step), weights_only=True)
             if step % cfg.log_interval == 0 or record is not None:

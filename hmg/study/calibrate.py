@@ -7,8 +7,9 @@ parameters for its regime and data, then the point's own: lr, warmup, fraction, 
 seed, which the study does not use, trained `calibration.jobs` at a time, then measured three ways: the
 offline validation MSE (best, and where it stopped), motion completion on the validation behaviours (the
 paper's protocol, 15 s), and the share still standing after a push on the pelvis. Fine-tuning points start
-from the study's pretraining run 0. The table and figure go to the scale's figures (`calibration.*`); the
-chosen recipe is then written into the params file by hand, and the report quotes the table.
+from the calibration's own pretraining run (the study's recipe, the calibration seed). The table and
+figure go to the scale's figures (`calibration.*`); the chosen recipe is then written into the params file
+by hand, and the report quotes the table.
 
 The sizes and the budget N (`calibration_budget.*`): Small is sized so that MoCapAct-Small from scratch runs
 out of data (stops by patience while its training MSE still falls) well inside its cap; MoCapAct-Large's point
@@ -31,7 +32,7 @@ from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.train import train
 from hmg.mocapact.layout import CONTROL_TIMESTEP
 from hmg.study.study import PRETRAIN, ModelSpec, Study
-from hmg.study.training import in_parallel, train_model
+from hmg.study.training import in_parallel
 
 
 def point_name(point: dict) -> str:
@@ -46,6 +47,8 @@ def train_point(study: Study, point: dict) -> dict:
     extra = {k: v for k, v in point.items() if k not in ("regime", "data", "fraction")}
     if spec.data == "large" and study.params.calibration.budgets and "steps" not in extra:
         extra["steps"] = max(study.params.calibration.budgets)
+    if spec.regime == "finetune":
+        extra["init"] = str(pretraining_run(study))
     cfg = study.train_config(spec, study.params.calibration.seed, **extra)
     return train(cfg, study.paths.calibration / point_name(point), study.paths, progress=False)
 
@@ -56,7 +59,8 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     if not points and not section.budgets:
         raise ValueError(f"{study.params.path}: calibration.points and budgets are empty; nothing to sweep")
     if any(p.get("regime") == "finetune" for p in points):
-        train_model(study, PRETRAIN, study.pretraining_of(section.seed), progress)
+        cfg = study.train_config(PRETRAIN, section.seed)
+        train(cfg, pretraining_run(study), study.paths, progress)
     records = in_parallel(train_point, [(study, p) for p in points], section.jobs, "calibration runs", progress)
     if section.budgets and all(any(_is(p, *key) for p in points) for key in _BUDGET_RUNS):
         budget_table(study, points)
@@ -149,6 +153,12 @@ def _read(run) -> tuple[dict, dict, list[dict]]:
         json.loads((run / "record.json").read_text()),
         read_jsonl(run / "log.jsonl"),
     )
+
+
+def pretraining_run(study: Study):
+    """The calibration's own pretraining run (the study's recipe, the calibration seed), which its
+    fine-tuning points start from."""
+    return study.paths.calibration / f"pretrain-s{study.params.calibration.seed}"
 
 
 def budget_table(study: Study, points: list[dict]) -> pd.DataFrame:

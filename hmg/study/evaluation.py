@@ -21,6 +21,7 @@ from hmg.mocapact.layout import CONTROL_TIMESTEP
 from hmg.sim.humanoid import Humanoid
 from hmg.study import plots
 from hmg.study.study import MAIN, MODELS, PRETRAIN, Study
+from hmg.study.watch import EvaluationClock
 
 
 # -- 04, 05, 06 evaluation ------------------------------------------------------------------------------------
@@ -32,6 +33,7 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
         (n, s, study.run_dir(study.models[n], s)) for n in names for s in study.seeds_of(n, seeds)
     ]
     out, plans = {}, {}  # the plan on MoCapAct data: one for the expert, one shared by every model
+    clock = None if progress else EvaluationClock(len(jobs), f"evaluation ({condition})")
     for name, seed, model in jobs:
         run = "expert" if model is None else model.name
         path = record_path(paths.evaluation, run, condition, cfg.seed)
@@ -42,6 +44,8 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
             "trained": None if model is None else json.loads((model / "record.json").read_text()),
         }
         if not (path.exists() and load_meta(path).get("config") == config):
+            if clock:
+                clock.next(f"{name} s{seed}")
             if (model is None) not in plans:
                 plans[model is None] = study.release_episodes(clips, cfg, whole=model is None)
             records = evaluate(

@@ -171,7 +171,7 @@ class Study:
         if spec.context is not None:
             overrides["context"] = spec.context
         if spec.regime == "finetune":
-            overrides["init"] = str(self.run_dir(PRETRAIN, self.pretraining_of(seed)))
+            overrides.setdefault("init", str(self.run_dir(PRETRAIN, self.pretraining_of(seed))))
         return self.params.train_config(spec.regime, **overrides)
 
     def clips(self, splits) -> dict[str, int]:
