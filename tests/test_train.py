@@ -42,6 +42,16 @@ def assert_same_weights(a, b, **tol):
             assert torch.equal(a[k], b[k]), k
 
 
+def kill_at_first_checkpoint(cmd: list[str], out: Path, env: dict) -> None:
+    """Start a training run into `out` and SIGKILL it once its first last.pt is written."""
+    proc = subprocess.Popen([*cmd, "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (out / "last.pt").exists() and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+
 def test_three_regimes(tiny_runs, tmp_path):
     paths, _ = tiny_runs
     out = tmp_path / "models"
@@ -87,12 +97,7 @@ def test_killed_run_resumes_to_the_same_weights(tiny_runs, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([*cmd, "--out", str(tmp_path / "whole")], check=True, env=env, capture_output=True)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([*cmd, "--out", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (killed / "last.pt").exists() and time.time() < deadline:
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    kill_at_first_checkpoint(cmd, killed, env)
     interrupted = torch.load(killed / "last.pt", weights_only=False)
     assert not interrupted["done"] and interrupted["step"] < 400  # it really was killed mid-run
     subprocess.run([*cmd, "--out", str(killed)], check=True, env=env, capture_output=True)
@@ -247,12 +252,7 @@ def test_early_stopping_ends_at_patience_keeps_snapshots_and_resumes_the_same(ti
     snapshot = torch.load(tmp_path / "whole" / "snapshots" / "step-10.pt", weights_only=False)
     assert snapshot["step"] == 10 and "optimizer" not in snapshot
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([*cmd, "--out", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (killed / "last.pt").exists() and time.time() < deadline:
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    kill_at_first_checkpoint(cmd, killed, env)
     subprocess.run([*cmd, "--out", str(killed)], check=True, env=env, capture_output=True)
     assert json.loads((killed / "record.json").read_text()) | {"wall_s": 0} == record | {"wall_s": 0}
     assert_same_weights(weights(tmp_path / "whole" / "best.pt"), weights(killed / "best.pt"))
