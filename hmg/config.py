@@ -333,6 +333,9 @@ class StudyConfig:
     from-scratch size, nested subsets of Large (Small and Large among them); empty: no curve."""
     finetune_rollouts: tuple[float, ...] = ()
     """... of each size fine-tuned from the one pretraining run (HMG on Small and on its shares)."""
+    scaling_stress: bool = True
+    """Every size of the scaling curve through the stress protocol too (False: the curve on the paper's
+    protocol alone; the stress protocol still runs on the models that the claims compare)."""
 
     def __post_init__(self):
         require(

@@ -59,6 +59,7 @@ study:
   # snippet): 40x in transitions from scratch, and HMG fine-tuned on 1/4, 1/2 and all of Small.
   scaling_rollouts: [0.5, 1, 2, 10, 20]
   finetune_rollouts: [0.5, 1, 2]
+  scaling_stress: false      # the curve on the paper's protocol; the stress protocol on the claims' models only
 # make calibrate: one seed per point (100, which the study does not use), the remaining train parameters as above.
 calibration:
   jobs: 2

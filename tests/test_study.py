@@ -10,7 +10,7 @@ from hmg.__main__ import main
 from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.paths import RunPaths
 from hmg.study import ModelSpec, Study
-from hmg.study.scaling import crossing
+from hmg.study.scaling import crossing, protocols
 from hmg.study.verdicts import Claims
 
 
@@ -44,6 +44,17 @@ def test_sizes_of_the_scaling_curve_are_nested_shares_of_small_or_large():
     assert [s.rollouts_of(s.models[n]) for n in s.scaling_names("scratch")] == [2, 4, 10, 40]
     with pytest.raises(ValueError, match="41 rollouts per snippet, expected 1 to Large's 40"):
         s.sized("scratch", 41)
+
+
+def test_the_scaling_curve_takes_the_stress_protocol_only_where_the_scale_asks():
+    def curve_protocols(**study):
+        s = Study(
+            Params("default", study=StudyConfig(pushes=(10.0,), long_seconds=6.0, **study)), RunPaths.for_scale("x")
+        )
+        return list(protocols(s))
+
+    assert curve_protocols() == ["paper", "push", "noise"]
+    assert curve_protocols(scaling_stress=False) == ["paper"]
 
 
 def test_the_crossing_on_the_scratch_curve_interpolates_in_log_transitions():

@@ -111,6 +111,15 @@ def evaluate_stress(study: Study, names, seeds=None, progress: bool = True) -> d
     return out
 
 
+def evaluate_scaling(study: Study, names, seeds=None, progress: bool = True) -> dict:
+    """The scaling curve's records: the paper's protocol on validation behaviours, and the stress protocol
+    where `study.scaling_stress` asks for it on every size."""
+    records = evaluate_models(study, names, seeds, ("val",), progress)
+    if study.config.scaling_stress:
+        records.update(evaluate_stress(study, names, seeds, progress))
+    return records
+
+
 def pooled(records: dict, name: str, condition: str) -> list[dict]:
     """All seeds' episodes of a model under a condition (a split of the paper's protocol, or a stress one)."""
     return [r for (n, _, c), recs in records.items() if n == name and c == condition for r in recs]

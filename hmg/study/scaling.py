@@ -41,6 +41,8 @@ def protocols(study: Study) -> dict[str, tuple[str, list[str], str]]:
     """The curve's protocols: id -> (split, the record conditions pooled, title)."""
     cfg = study.config
     out = {"paper": ("val", ["val"], "the paper's protocol, validation behaviours")}
+    if not cfg.scaling_stress:
+        return out
     if cfg.pushes:
         out["push"] = ("all", [f"push{p:g}" for p in cfg.pushes], "pushes, every behaviour")
     if cfg.long_seconds:
