@@ -222,7 +222,12 @@ def budget_table(study: Study, points: list[dict]) -> pd.DataFrame:
         f"scratch on Small or a share of it and {counts['finetune']} fine-tuned ({jobs} at a time), estimated at "
         f"{pace:.3f} s per step with Small's and the quickest fine-tuning point's steps, against "
         f"{section.minutes:g} min; "
-        f"N = {chosen} is the largest that fits. params/{study.scale}.yaml has train.budget = {study.params.budget}.",
+        + (
+            f"N = {chosen} is the largest that fits"
+            if len(fits)
+            else f"no candidate fits, so N = {chosen}, the smallest, and the study runs over its time"
+        )
+        + f". params/{study.scale}.yaml has train.budget = {study.params.budget}.",
     )
     save_figure(_budget_figure(large_log, small_log, chosen), paths.figures, "calibration_budget")
     return table
