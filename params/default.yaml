@@ -33,7 +33,7 @@ train:
            weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, snapshot_from: 50,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
   pretrain: {data: large}
-  finetune: {data: small, lr: 1.0e-3, warmup: 100, freeze: none}   # calibrated: best validation MSE (paper: 3e-7)
+  finetune: {data: small, lr: 1.0e-3, warmup: 20, freeze: none}    # calibrated: best validation MSE (paper: 3e-7)
   scratch: {data: large}                    # Large, Small, the memoryless model and the scaling curve
   small_data: {steps: 4000}
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
