@@ -9,7 +9,7 @@ data:
   mocap_file: runs/smoke/standin/mocap.h5
   experts_dir: null                  # no MoCapAct clip experts in a stand-in: prompts are replayed
 train:
-  budget: 5              # pretraining and every from-scratch run 5 steps, fine-tuning 1 (paper: 2 M, 400 K)
+  budget: 2              # pretraining and every from-scratch run 2 steps, fine-tuning 1 (paper: 2 M, 400 K)
   common: {preset: paper, batch_size: 256, lr: 3.0e-6, schedule: constant, warmup: 0,
            weight_decay: 0.1, grad_clip: 1.0, loss: gaussian_nll, upsample: true, val_interval: 5,
            val_windows: 256, checkpoint_interval: 5, log_interval: 1, threads: 2}
