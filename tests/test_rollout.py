@@ -226,3 +226,31 @@ def test_rollout_benchmark_runs_on_the_public_worker_api(setup):
     assert result["batch"] == 4 and result["parameters"] == R.Policy(out / "s").model.n_params()
     for key in ("batched_control_steps_per_s", "raw_mj_step_x6_per_s", "composer_one_episode_per_s"):
         assert result[key] > 0, key
+
+
+@pytest.mark.parametrize("context", [32, 1])
+def test_the_rollouts_policy_predicts_what_training_does_at_the_same_position(setup, tmp_path, context):
+    """A recorded validation episode, its contexts built as the rollout builds them step by step, through
+    the rollout's Policy: the action the training forward predicts at the same position of its windows."""
+    from hmg.learn.checkpoint import load_checkpoint
+    from hmg.learn.train import window_predictions
+    from hmg.mocapact.cache import WindowDataset, build_cache
+
+    paths, _, _ = setup
+    run = tmp_path / "run"
+    args = ["train", "scratch", "--scale", "smoke", "--runs", str(paths.root.parent), *FAST, "--steps", "6"]
+    assert main([*args, "--context", str(context), "--out", str(run)]) == 0
+    data = paths.dataset("large")
+    windows = WindowDataset(build_cache(data, paths.cache, read_split(data, "val"), 1.0, progress=False))
+    first = np.flatnonzero(windows.index["window_episode"] == windows.index["window_episode"][0])
+    history = windows.obs[windows.obs_rows[first[0]] : windows.obs_rows[first[-1]] + 32]  # the episode's rows
+    assert len(first) > 8 and np.array_equal(windows.batch(first[-1:])[0][0], history[-32:])
+
+    policy = R.Policy(run / "best.pt")
+    cfg = TrainConfig(**load_checkpoint(run / "best.pt")["train_config"])
+    with torch.no_grad():
+        trained = window_predictions(policy.model, cfg, torch.from_numpy(windows.batch(first)[0])).numpy()
+    for t in range(len(history)):  # step t: the rollout has seen observations 0..t
+        acted = policy.act(policy.context_of(list(history[: t + 1]))[None])[0]
+        window, position = max(t - 31, 0), min(t, 31)  # the training window whose position `position` is step t
+        np.testing.assert_allclose(acted, np.clip(trained[window, position], -1, 1), atol=1e-5, err_msg=f"step {t}")

@@ -156,6 +156,10 @@ class Policy:
         self.context = self.model.config.block_size
         """Observations the model sees: the last `context` of the episode."""
 
+    def context_of(self, history: list[np.ndarray]) -> np.ndarray:
+        """What the model sees at the current step: the episode's last `context` observations, oldest first."""
+        return np.asarray(history[-self.context :], dtype=np.float32)
+
     @torch.no_grad()
     def act(self, contexts: np.ndarray) -> np.ndarray:
         """Actions for (B, t, 206) contexts (t <= context): the prediction at the last step, clipped."""
@@ -250,7 +254,7 @@ def run_batch(job: tuple[list[Episode], RolloutConfig, int]) -> list[dict]:
                 for i in idx
             ]
         else:
-            contexts = np.stack([np.asarray(obs[i][-policy.context :], dtype=np.float32) for i in idx])
+            contexts = np.stack([policy.context_of(obs[i]) for i in idx])
             actions = policy.act(contexts)
         for i, a in zip(idx, actions):
             d = datas[i]

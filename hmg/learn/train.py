@@ -96,9 +96,7 @@ def loss_fn(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(training loss, mean squared error). `forward` is the model or its DDP wrapper (which
     synchronises gradients only through its own call); pretraining targets are normalised."""
-    if cfg.context is not None:  # shorter blocks: the windows' consecutive pieces
-        obs, target = (a.reshape(-1, cfg.context, a.shape[-1]) for a in (obs, target))
-    pred = forward(obs).float()
+    pred = window_predictions(forward, cfg, obs)
     if cfg.regime == "pretrain":
         target = normalise(target)
     mse = F.mse_loss(pred, target)
@@ -106,6 +104,15 @@ def loss_fn(
         nll = 0.5 * ((target - pred) / GAUSSIAN_STD) ** 2 + math.log(GAUSSIAN_STD) + 0.5 * math.log(2 * math.pi)
         return nll.sum(), mse
     return mse, mse
+
+
+def window_predictions(forward, cfg: TrainConfig, obs: torch.Tensor) -> torch.Tensor:
+    """The predictions at every position of (B, 32, obs) windows as training makes them, (B, 32, out);
+    with a shorter context the model sees the windows' consecutive pieces of that length."""
+    if cfg.context is None:
+        return forward(obs).float()
+    pred = forward(obs.reshape(-1, cfg.context, obs.shape[-1])).float()
+    return pred.reshape(*obs.shape[:2], pred.shape[-1])
 
 
 class NonFiniteLoss(ArithmeticError):
