@@ -11,6 +11,9 @@ from hmg.__main__ import main
 from hmg.config import RolloutConfig, TrainConfig
 from hmg.evaluate import rollout as R
 from hmg.evaluate.records import load_meta, load_records, record_path, save_records
+from hmg.learn.checkpoint import load_checkpoint
+from hmg.learn.train import window_predictions
+from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_frames, describe, read_split
 
 FAST = (
@@ -232,10 +235,6 @@ def test_rollout_benchmark_runs_on_the_public_worker_api(setup):
 def test_the_rollouts_policy_predicts_what_training_does_at_the_same_position(setup, tmp_path, context):
     """A recorded validation episode, its contexts built as the rollout builds them step by step, through
     the rollout's Policy: the action the training forward predicts at the same position of its windows."""
-    from hmg.learn.checkpoint import load_checkpoint
-    from hmg.learn.train import window_predictions
-    from hmg.mocapact.cache import WindowDataset, build_cache
-
     paths, _, _ = setup
     run = tmp_path / "run"
     args = ["train", "scratch", "--scale", "smoke", "--runs", str(paths.root.parent), *FAST, "--steps", "6"]

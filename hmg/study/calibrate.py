@@ -39,10 +39,13 @@ def point_name(point: dict) -> str:
     return "-".join(f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in sorted(point.items()))
 
 
-def train_point(study: Study, point: dict) -> dict:
+def train_point(study: Study, point: dict | None) -> dict:
     """One point's run: the study's recipe for its regime and data, then the point's own settings, at the
     calibration seed; MoCapAct-Large's at the largest candidate N (a constant rate after warm-up makes a
-    shorter budget a prefix of it)."""
+    shorter budget a prefix of it). None: the calibration's own pretraining run."""
+    if point is None:
+        cfg = study.train_config(PRETRAIN, study.params.calibration.seed)
+        return train(cfg, pretraining_run(study), study.paths, progress=False)
     spec = ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
     extra = {k: v for k, v in point.items() if k not in ("regime", "data", "fraction")}
     if spec.data == "large" and study.params.calibration.budgets and "steps" not in extra:
@@ -58,10 +61,14 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     points, push = section.points, section.push
     if not points and not section.budgets:
         raise ValueError(f"{study.params.path}: calibration.points and budgets are empty; nothing to sweep")
-    if any(p.get("regime") == "finetune" for p in points):
-        cfg = study.train_config(PRETRAIN, section.seed)
-        train(cfg, pretraining_run(study), study.paths, progress)
-    records = in_parallel(train_point, [(study, p) for p in points], section.jobs, "calibration runs", progress)
+    # The fine-tuning points wait for the pretraining they start from, which trains beside the other points.
+    tuned = [i for i, p in enumerate(points) if p.get("regime") == "finetune"]
+    first = [None] * bool(tuned) + [p for i, p in enumerate(points) if i not in tuned]
+    done = in_parallel(train_point, [(study, p) for p in first], section.jobs, "calibration runs", progress)
+    done += in_parallel(train_point, [(study, points[i]) for i in tuned], section.jobs, "fine-tuning points", progress)
+    order = [i for i in range(len(points)) if i not in tuned] + tuned
+    by_point = dict(zip(order, done[bool(tuned) :]))
+    records = [by_point[i] for i in range(len(points))]
     if section.budgets and all(any(_is(p, *key) for p in points) for key in _BUDGET_RUNS):
         budget_table(study, points)
     paper = study.params.rollout_config(episodes_per_clip=section.prompts)

@@ -75,14 +75,14 @@ def _val_mse(run: Path) -> dict[int, float]:
 
 def curves_table(study: Study, lengths: dict) -> pd.DataFrame:
     """`closed_loop_curves.{csv,png}`: one row per (model, seed, step) with its 95 % interval over episodes."""
-    rows, val_mse = [], {}
+    rows, runs = [], {}
     for (name, seed, step), values in sorted(
         lengths.items(), key=lambda kv: (CURVE_MODELS.index(kv[0][0]), *kv[0][1:])
     ):
         run = study.run_dir(study.models[name], seed)
-        if run not in val_mse:  # each run's log read once
-            val_mse[run] = _val_mse(run)
-        config = json.loads((run / "config.json").read_text())
+        if run not in runs:  # each run's log and configuration read once
+            runs[run] = (_val_mse(run), json.loads((run / "config.json").read_text()))
+        val_mse, config = runs[run]
         batch = config["train"]["batch_size"]
         low, high = metrics.bootstrap_ci(values)
         rows.append(
@@ -92,7 +92,7 @@ def curves_table(study: Study, lengths: dict) -> pd.DataFrame:
                 "step": step,
                 "samples": step * batch,
                 "epochs": step * batch / config["train_windows"],
-                "val_mse": val_mse[run].get(step, np.nan),
+                "val_mse": val_mse.get(step, np.nan),
                 "mean_length_s": float(values.mean()),
                 "low": low,
                 "high": high,
