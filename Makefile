@@ -15,7 +15,8 @@ endif
 export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
-.PHONY: all help env test data standin locomotion pretrain models ablation durability metrics qualitative figures calibrate lab \
+.PHONY: all help env test data standin locomotion pretrain models ablation durability history metrics qualitative figures \
+        calibrate lab \
         verify divergence \
         bench bench-stream gpu-check lock clean clean-data
 .DELETE_ON_ERROR:
@@ -23,7 +24,8 @@ export MPLBACKEND ?= Agg
 all: figures
 
 help:
-	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | metrics | qualitative |"
+	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | history | metrics |"
+	@echo "     qualitative |"
 	@echo "     figures (all of the study) | calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
 	@echo "     committed figures) | divergence | lab (JupyterLab) | bench | lock |"
 	@echo "     bench-stream DIRS=\"DIR ...\" [WORKERS=\"1 2 4\"] [STREAM_TMP=DIR] (window-cache build GB/s and peak RSS) |"
@@ -67,7 +69,7 @@ endif
 # runs/<scale>/notebooks/; its steps reuse what earlier runs left (finished training runs, saved
 # evaluation records), so a second `make figures` reruns nothing.
 NB_DIR    := $(RUNS)/notebooks
-NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_metrics 07_qualitative
+NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_history 07_metrics 08_qualitative
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
 NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
@@ -82,15 +84,17 @@ $(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb
 $(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb
 $(NB_DIR)/04_dataset_size.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/05_durability.ipynb: $(NB_DIR)/03_models.ipynb
-$(NB_DIR)/06_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb
-$(NB_DIR)/07_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
+$(NB_DIR)/06_history.ipynb: $(NB_DIR)/03_models.ipynb
+$(NB_DIR)/07_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb $(NB_DIR)/06_history.ipynb
+$(NB_DIR)/08_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
 
 pretrain:    $(NB_DIR)/02_pretrain.ipynb
 models:      $(NB_DIR)/03_models.ipynb
 ablation:    $(NB_DIR)/04_dataset_size.ipynb
 durability:  $(NB_DIR)/05_durability.ipynb
-metrics:     $(NB_DIR)/06_metrics.ipynb
-qualitative: $(NB_DIR)/07_qualitative.ipynb
+history:     $(NB_DIR)/06_history.ipynb
+metrics:     $(NB_DIR)/07_metrics.ipynb
+qualitative: $(NB_DIR)/08_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 
 # Every locomotion family with the stepping expert it ships with, measured without writing a dataset

@@ -60,6 +60,15 @@ study:
   scaling_rollouts: [0.5, 1, 2, 10, 20]
   finetune_rollouts: [0.5, 1, 2]
   scaling_stress: false      # the curve on the paper's protocol; the stress protocol on the claims' models only
+  # Does the history help? The GPT on Large at contexts 1 (Memoryless-Large), 4, 16 (one seed each) and 32
+  # (MoCapAct-Large), and MoCapAct-Large cut to 1, 4 and 16 without training; the memoryless GPT, MoCapAct-Large
+  # and HMG again without actuator_activation (the filtered past actions); MoCapAct-Large with half its training
+  # positions blind to their past (history dropout 0.5, ChauffeurNet's rate, fixed before any run).
+  context_lengths: [1, 4, 16, 32]
+  context_seeds: [0]
+  context_cuts: [1, 4, 16]
+  reduced_observations: no_activation
+  history_dropout: 0.5
 # make calibrate: one seed per point (100, which the study does not use), the remaining train parameters as above.
 calibration:
   jobs: 2

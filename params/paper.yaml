@@ -19,5 +19,8 @@ train:
   pretrain: {data: large, loss: mse}
   finetune: {data: small, lr: 3.0e-7}
   scratch: {data: large}
+# Does the history help? The context-length curve, the ablation without actuator_activation, history dropout.
+study: {context_lengths: [1, 4, 16, 32], context_cuts: [1, 4, 16], reduced_observations: no_activation,
+        history_dropout: 0.5}
 # MoCapAct's evaluation: 100 episodes per clip snippet, 500 steps, dropout on (--nodeterministic).
 rollout: {episodes_per_clip: 100, max_steps: 500, dropout: true, batch_size: 64, workers: 8}

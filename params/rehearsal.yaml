@@ -20,7 +20,8 @@ rollout: {episodes_per_clip: 1, max_steps: 500, dropout: true, batch_size: 8, wo
 study: {seeds: [0], ablation_seeds: [0], jobs: 1, train_prompts: 1, val_prompts: 1, pushes: [20],
         curve_prompts: 1, push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6,
         scaling_rollouts: [1, 2, 4], finetune_rollouts: [1, 2],
-        gain_windows: 8}          # 56 backward passes of the 57 M GPT per model: 8 windows, not 256
+        gain_windows: 8,          # 56 backward passes of the 57 M GPT per model: 8 windows, not 256
+        context_cuts: [16], reduced_observations: no_activation}  # the history study's path, not its curve
 calibration:
   jobs: 1
   budgets: [5]

@@ -22,7 +22,8 @@ train:
 rollout: {max_steps: 80, batch_size: 4, workers: 2}
 study: {seeds: [0, 1], pretrain_seeds: [0, 1], ablation_seeds: [0], jobs: 2, train_prompts: 1, val_prompts: 2,
         curve_prompts: 1, pushes: [10, 30], push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1,
-        continuation_seconds: 0.6, scaling_rollouts: [0.5, 1, 2, 4], finetune_rollouts: [0.5, 1, 2]}
+        continuation_seconds: 0.6, scaling_rollouts: [0.5, 1, 2, 4], finetune_rollouts: [0.5, 1, 2],
+        context_lengths: [1, 8, 32], context_cuts: [8], reduced_observations: no_activation, history_dropout: 0.5}
 calibration:
   jobs: 2
   budgets: [20]

@@ -29,8 +29,9 @@ def test_notebook_hygiene():
         "03_models",
         "04_dataset_size",
         "05_durability",
-        "06_metrics",
-        "07_qualitative",
+        "06_history",
+        "07_metrics",
+        "08_qualitative",
     ]
     for path in NOTEBOOKS:
         nb = json.loads(path.read_text())
@@ -136,7 +137,8 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     assert list(claims.columns) == ["claim", "protocol", "split", "a", "b", "p", "verdict"]
     assert {"premise", "data_efficiency", "as_long_as_large", "context_matters"} <= set(claims.claim)
     assert set(claims.protocol) <= {
-        "paper", "push", "noise", "continuation", "scores", "curves (fine-tuning)", "curves (with pretraining)"
+        "paper", "push", "noise", "continuation", "scores", "curves (fine-tuning)", "curves (with pretraining)",
+        "context gap",
     }  # fmt: skip
     assert {"quicker", "more_data_helps_scratch", "small_fails_beyond_5s"} <= set(claims.claim)
     assert set(claims.verdict) <= {"supported", "contradicted", "not supported", "untestable"}
@@ -145,6 +147,20 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
         if premise[(row.protocol, row.split)] != "supported":
             assert row.verdict == "untestable", row
     assert (figures / "scaling.png").exists() and (figures / "feedback_gains.md").exists()
+    # Does the history help? The context curve (trained and cut points), the copycat measures and their claims.
+    context = pd.read_csv(figures / "context.csv")
+    assert set(zip(context.context, context.kind)) == {(1, "trained"), (8, "trained"), (32, "trained"), (8, "cut")}
+    assert {"val MSE (last position)", "val MSE (all positions)", "continuation (rad)", "squat (s)"} <= set(context)
+    assert (context.low <= context.mean_length_s).all() and (context.mean_length_s <= context.high).all()
+    assert (figures / "context.png").exists()
+    copycat = pd.read_csv(figures / "copycat.csv").set_index("model")
+    assert 0 < copycat.loc["MoCapAct-Large", "share on past"] < 1
+    assert copycat.loc["MoCapAct-Large-no_activation", "share on past activation"] == 0  # it has no such channel
+    assert "## Does the history help, and why?" in report
+    assert {"context_helps", "copycat", "partial_observability"} <= set(claims.claim)
+    assert set(claims[claims.claim == "partial_observability"].split) == {
+        "val (context 32)", "val (context 1)", "val (HMG)"
+    }  # fmt: skip
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(
             str(NOTEBOOKS[0]),

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 from hmg.config import DataConfig, RolloutConfig
 from hmg.evaluate.experts import ClipExpert, find_expert, load_expert
 from hmg.learn.checkpoint import model_from_checkpoint
+from hmg.mocapact import observations as obs_sets
 from hmg.mocapact.dataset import describe
 from hmg.mocapact.h5 import DataError
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP, REF_LOOKAHEAD, TERMINATION_ERROR
@@ -143,7 +144,13 @@ def plan_episodes(clips: dict[str, int], cfg: RolloutConfig) -> list[Episode]:
 class Policy:
     """A GPT with an action head as a batched controller over FIFO contexts of raw observations."""
 
-    def __init__(self, checkpoint: str | os.PathLike, dropout: bool = False, device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike,
+        dropout: bool = False,
+        device: str | torch.device = "cpu",
+        context: int | None = None,
+    ):
         self.device = torch.device(device)
         """Where the forward runs; contexts and actions stay numpy arrays on the host."""
         self.model = model_from_checkpoint(checkpoint).to(self.device)
@@ -152,9 +159,15 @@ class Policy:
                 f"{checkpoint}: the model has an {self.model.head_kind} head; a policy needs an "
                 "action head (a fine-tuned or from-scratch run, not a pretraining run)"
             )
+        block = self.model.config.block_size
+        if context is not None and not 1 <= context <= block:
+            raise ValueError(f"{checkpoint}: context {context}, expected 1 to the model's block size {block}")
         self.model.train(dropout)
-        self.context = self.model.config.block_size
-        """Observations the model sees: the last `context` of the episode."""
+        self.context = block if context is None else context
+        """Observations the model sees: the last `context` of the episode (fewer than its block size: the
+        history cut without training)."""
+        self.columns = obs_sets.columns(self.model.config.observations)
+        """The model's observation set within the GPT's 206-dim observation that the humanoid gives."""
 
     def context_of(self, history: list[np.ndarray]) -> np.ndarray:
         """What the model sees at the current step: the episode's last `context` observations, oldest first."""
@@ -162,15 +175,20 @@ class Policy:
 
     @torch.no_grad()
     def act(self, contexts: np.ndarray) -> np.ndarray:
-        """Actions for (B, t, 206) contexts (t <= context): the prediction at the last step, clipped."""
-        out = self.model.forward_last(torch.from_numpy(contexts).to(self.device))
+        """Actions for (B, t, 206) contexts (t <= context): the prediction at the last step, clipped. The
+        model reads its observation set's columns."""
+        if len(self.columns) != contexts.shape[-1]:
+            contexts = contexts[..., self.columns]
+        out = self.model.forward_last(torch.from_numpy(np.ascontiguousarray(contexts)).to(self.device))
         return np.clip(out.cpu().numpy().astype(np.float64), -1.0, 1.0)
 
 
 _worker: dict = {}
 
 
-def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool, mocap_file: str | None = None) -> Policy | None:
+def start_worker(
+    clips_dir: str, checkpoint: str | None, dropout: bool, mocap_file: str | None = None, context: int | None = None
+) -> Policy | None:
     """Set this process up for `run_batch`: the humanoid, the standing gain cached in `clips_dir`, a
     cache of tracked references (a clip without one takes its reference from `mocap_file`, if given)
     and the policy (None: the expert), which it returns. The pool's initializer; a caller that runs
@@ -185,7 +203,7 @@ def start_worker(clips_dir: str, checkpoint: str | None, dropout: bool, mocap_fi
         mocap_file=mocap_file,
         tracked={},
         clip_experts={},
-        policy=Policy(checkpoint, dropout) if checkpoint else None,
+        policy=Policy(checkpoint, dropout, context=context) if checkpoint else None,
     )
     return _worker["policy"]
 
@@ -390,13 +408,15 @@ def evaluate(
     episodes: list[Episode] | None = None,
     desc: str = "episodes",
     mocap_file: str | os.PathLike | None = None,
+    context: int | None = None,
 ) -> list[dict]:
     """Motion-completion records for every planned episode (checkpoint None: the expert itself).
     `episodes` overrides the plan (e.g. replayed prompts from `plan_replays`); `mocap_file` gives the
     termination reference of clips without an expert reference (MoCapAct data: dm_control's CMU 2020
-    file), without which such an episode ends on a non-foot contact alone (`ends_on` in each record)."""
+    file), without which such an episode ends on a non-foot contact alone (`ends_on` in each record);
+    `context` cuts the policy's history to its last observations (None: the model's block size)."""
     if checkpoint is not None:
-        Policy(checkpoint)  # fail here, with a clear message, not inside a worker
+        Policy(checkpoint, context=context)  # fail here, with a clear message, not inside a worker
     if episodes is None:
         missing = [c for c in clips if not expert_reference(clips_dir, c).exists()]
         if missing:
@@ -410,6 +430,7 @@ def evaluate(
         None if checkpoint is None else str(checkpoint),
         cfg.dropout,
         mocap_file and str(mocap_file),
+        context,
     )
     with mp.get_context("fork").Pool(max(1, cfg.workers), **die_with_parent(start_worker, init)) as pool:
         batches = list(tqdm(pool.imap(run_batch, jobs), total=len(jobs), desc=desc, unit="batch", disable=not progress))

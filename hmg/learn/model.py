@@ -19,6 +19,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hmg.mocapact import observations as obs_sets
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, OBS_DIM
 
 HEADS = {"observation": OBS_DIM, "action": ACT_DIM}
@@ -34,10 +35,18 @@ class GPTConfig:
     """Embedding, attention and residual dropout (MoCapAct: 0.1 for all three)."""
     obs_dim: int = OBS_DIM
     act_dim: int = ACT_DIM
+    observations: str = obs_sets.FULL
+    """The observation set it reads (hmg.mocapact.observations); obs_dim is its size."""
 
     def __post_init__(self):
         if self.n_embd % self.n_head:
             raise ValueError(f"n_embd={self.n_embd} is not divisible by n_head={self.n_head}")
+        obs_sets.require_set(self.observations, "model observations")
+        if self.obs_dim != obs_sets.dim(self.observations):
+            raise ValueError(
+                f"obs_dim={self.obs_dim}, but the observation set {self.observations!r} has "
+                f"{obs_sets.dim(self.observations)} dims"
+            )
 
     def n_params(self, head: str) -> int:
         """MoCapAct's count: L(12 d² + 13 d) + (O + 1) d + T d + 2 d + d · outputs."""
@@ -56,8 +65,11 @@ PRESETS = {
 
 
 def preset(name: str, **overrides) -> GPTConfig:
+    """A preset's shape with `overrides` (an `observations` set brings its obs_dim)."""
     if name not in PRESETS:
         raise ValueError(f"unknown GPT preset {name!r}; expected one of {sorted(PRESETS)}")
+    if "observations" in overrides:
+        overrides.setdefault("obs_dim", obs_sets.dim(overrides["observations"]))
     return replace(PRESETS[name], **overrides)
 
 
@@ -78,9 +90,10 @@ class CausalSelfAttention(nn.Module):
         self.resid_drop = nn.Dropout(c.dropout)
         self.n_head = c.n_head
 
-    def forward(self, x: torch.Tensor, last_only: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, last_only: bool = False, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Causal self-attention; with `last_only`, only the last position's output (its query sees
-        every key, so no mask is needed)."""
+        every key, so no mask is needed); `mask` (B, 1, T, T), True where a query may attend, replaces
+        the causal one."""
         B, T, C = x.shape
         shape = (B, T, self.n_head, C // self.n_head)
         k = self.key(x).view(shape).transpose(1, 2)
@@ -89,7 +102,12 @@ class CausalSelfAttention(nn.Module):
             x, T = x[:, -1:], 1
         q = self.query(x).view(B, T, self.n_head, C // self.n_head).transpose(1, 2)
         y = F.scaled_dot_product_attention(
-            q, k, v, is_causal=not last_only, dropout_p=self.attn_pdrop if self.training else 0.0
+            q,
+            k,
+            v,
+            attn_mask=mask,
+            is_causal=not last_only and mask is None,
+            dropout_p=self.attn_pdrop if self.training else 0.0,
         )
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
 
@@ -104,10 +122,19 @@ class Block(nn.Module):
             nn.Linear(c.n_embd, 4 * c.n_embd), nn.GELU(), nn.Linear(4 * c.n_embd, c.n_embd), nn.Dropout(c.dropout)
         )
 
-    def forward(self, x: torch.Tensor, last_only: bool = False) -> torch.Tensor:
-        y = self.attn(self.ln1(x), last_only)
+    def forward(self, x: torch.Tensor, last_only: bool = False, mask: torch.Tensor | None = None) -> torch.Tensor:
+        y = self.attn(self.ln1(x), last_only, mask)
         x = (x[:, -1:] if last_only else x) + y
         return x + self.mlp(self.ln2(x))
+
+
+def history_mask(memoryless: torch.Tensor) -> torch.Tensor:
+    """The attention mask (B, 1, T, T) of causal attention in which the positions where `memoryless`
+    (B, T) is True see only themselves."""
+    T = memoryless.shape[1]
+    causal = torch.ones(T, T, dtype=torch.bool, device=memoryless.device).tril()
+    own = torch.eye(T, dtype=torch.bool, device=memoryless.device)
+    return (causal & (~memoryless[:, :, None] | own)).unsqueeze(1)
 
 
 def _init_weights(module: nn.Module) -> None:
@@ -144,21 +171,23 @@ class GPT(nn.Module):
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
         return (obs - self.obs_mean) / torch.sqrt(self.obs_var + 1e-8)
 
-    def trunk(self, obs: torch.Tensor, upto: int | None = None) -> torch.Tensor:
-        """Hidden states after `upto` blocks (all of them, then ln_f, when None)."""
+    def trunk(self, obs: torch.Tensor, upto: int | None = None, memoryless: torch.Tensor | None = None) -> torch.Tensor:
+        """Hidden states after `upto` blocks (all of them, then ln_f, when None). `memoryless` (B, T) bool:
+        those positions attend to their own observation only (history dropout)."""
         T = obs.shape[1]
         if T > self.config.block_size:
             raise ValueError(f"context of {T} steps exceeds block_size {self.config.block_size}")
         x = self.drop(self.tok_emb(self.normalise(obs)) + self.pos_emb[:, :T])
-        if upto is not None:
-            return self.blocks[:upto](x)
-        return self.ln_f(self.blocks(x))
+        mask = None if memoryless is None else history_mask(memoryless)
+        for block in self.blocks if upto is None else self.blocks[:upto]:
+            x = block(x, mask=mask)
+        return x if upto is not None else self.ln_f(x)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, memoryless: torch.Tensor | None = None) -> torch.Tensor:
         squeeze = obs.dim() == 2
         if squeeze:
             obs = obs.unsqueeze(1)
-        out = self.head(self.trunk(obs))
+        out = self.head(self.trunk(obs, memoryless=memoryless))
         return out.squeeze(1) if squeeze else out
 
     def forward_last(self, obs: torch.Tensor) -> torch.Tensor:

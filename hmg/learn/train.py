@@ -45,6 +45,7 @@ from hmg.learn.model import GPT, preset
 from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats, remove_made
 from hmg.mocapact.dataset import read_split
 from hmg.mocapact.h5 import DataError
+from hmg.mocapact.observations import ObservationSetMismatch, check_same_set
 from hmg.paths import RunPaths
 
 GAUSSIAN_STD = 0.1  # MoCapAct's fixed policy std
@@ -92,11 +93,12 @@ def batch_indices(cfg: TrainConfig, step: int, n: int, world: World) -> np.ndarr
 
 
 def loss_fn(
-    forward, normalise, cfg: TrainConfig, obs: torch.Tensor, target: torch.Tensor
+    forward, normalise, cfg: TrainConfig, obs: torch.Tensor, target: torch.Tensor, memoryless=None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(training loss, mean squared error). `forward` is the model or its DDP wrapper (which
-    synchronises gradients only through its own call); pretraining targets are normalised."""
-    pred = window_predictions(forward, cfg, obs)
+    synchronises gradients only through its own call); pretraining targets are normalised; `memoryless`
+    (B, 32) bool: the positions whose history is dropped (`history_positions`)."""
+    pred = window_predictions(forward, cfg, obs, memoryless)
     if cfg.regime == "pretrain":
         target = normalise(target)
     mse = F.mse_loss(pred, target)
@@ -106,13 +108,22 @@ def loss_fn(
     return mse, mse
 
 
-def window_predictions(forward, cfg: TrainConfig, obs: torch.Tensor) -> torch.Tensor:
+def window_predictions(forward, cfg: TrainConfig, obs: torch.Tensor, memoryless=None) -> torch.Tensor:
     """The predictions at every position of (B, 32, obs) windows as training makes them, (B, 32, out);
     with a shorter context the model sees the windows' consecutive pieces of that length."""
     if cfg.context is None:
-        return forward(obs).float()
-    pred = forward(obs.reshape(-1, cfg.context, obs.shape[-1])).float()
+        return forward(obs, memoryless=memoryless).float()
+    pieces = obs.reshape(-1, cfg.context, obs.shape[-1])
+    pred = forward(pieces, memoryless=None if memoryless is None else memoryless.reshape(-1, cfg.context)).float()
     return pred.reshape(*obs.shape[:2], pred.shape[-1])
+
+
+def history_positions(cfg: TrainConfig, obs: torch.Tensor) -> torch.Tensor | None:
+    """History dropout: the training positions that see only their own observation, each with probability
+    `history_dropout` (drawn from torch's generator, which the loop seeds by step); None when off."""
+    if not cfg.history_dropout:
+        return None
+    return torch.rand(obs.shape[:2], device=obs.device) < cfg.history_dropout
 
 
 class NonFiniteLoss(ArithmeticError):
@@ -143,7 +154,7 @@ def train_step(
     `net` is what runs the forward (the model, its DDP wrapper or its compiled form); `model` holds
     the parameters. Returns (training loss, mean squared error)."""
     with autocast:
-        loss, mse = loss_fn(net, model.normalise, cfg, obs, target)
+        loss, mse = loss_fn(net, model.normalise, cfg, obs, target, history_positions(cfg, obs))
     if not torch.isfinite(loss):
         raise NonFiniteLoss(loss.item())
     optimizer.zero_grad(set_to_none=True)
@@ -199,6 +210,8 @@ def train(cfg: TrainConfig, out: str | os.PathLike, paths: RunPaths, progress: b
     torch.manual_seed(cfg.seed)  # initial weights (and a fine-tuned run's new head) follow the seed
     model = initial_model(cfg, data_dir).to(world.device)  # first: a bad --init fails before the cache is built
     train_set, val_set = datasets(cfg, data_dir, paths.cache, world, progress)
+    for windows in (train_set, val_set):
+        check_same_set(model.config.observations, windows.observations, cfg.name, str(windows.cache))
     optimizer = model.optimizer(cfg.lr, cfg.weight_decay, cfg.betas)
     run = Run(cfg, out, world, model, optimizer, _stored(cfg, out))
     if run.last.exists():
@@ -242,16 +255,22 @@ def datasets(
         made = []
         try:
             for clips, fraction in ((train_clips, cfg.fraction), (val_clips, 1.0)):
-                build_cache(data_dir, cache_dir, clips, fraction, progress, made, cache_workers(len(clips)))
+                build_cache(
+                    data_dir, cache_dir, clips, fraction, progress, made, cache_workers(len(clips)), cfg.observations
+                )
         except DataError:  # a run refused for its data leaves no cache behind
             remove_made(made)
             raise
     if world.size > 1:
         dist.barrier()
     train_set = WindowDataset(
-        build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=False), target, upsample=cfg.upsample
+        build_cache(data_dir, cache_dir, train_clips, cfg.fraction, progress=False, observations=cfg.observations),
+        target,
+        upsample=cfg.upsample,
     )
-    val_set = WindowDataset(build_cache(data_dir, cache_dir, val_clips, 1.0, progress=False), target)
+    val_set = WindowDataset(
+        build_cache(data_dir, cache_dir, val_clips, 1.0, progress=False, observations=cfg.observations), target
+    )
     return train_set, val_set
 
 
@@ -260,15 +279,21 @@ def initial_model(cfg: TrainConfig, data_dir: Path) -> GPT:
     overrides = {} if cfg.dropout is None else {"dropout": cfg.dropout}
     if cfg.context is not None:
         overrides["block_size"] = cfg.context
-    mean, var = normalisation_stats(data_dir)
+    mean, var = normalisation_stats(data_dir, observations=cfg.observations)
     if cfg.regime != "finetune":
-        model = GPT(preset(cfg.preset, **overrides), cfg.head)
+        model = GPT(preset(cfg.preset, observations=cfg.observations, **overrides), cfg.head)
         model.set_normalisation(mean, np.maximum(var, cfg.obs_var_floor))
         return model
     init = resolve_checkpoint(cfg.init)
     model = model_from_checkpoint(init)
     if model.head_kind != "observation":
         raise TrainingError(f"{init}: expected a pretraining checkpoint (observation head), got {model.head_kind}")
+    try:
+        check_same_set(
+            model.config.observations, cfg.observations, str(init), f"this run (observations: {cfg.observations})"
+        )
+    except ObservationSetMismatch as e:
+        raise TrainingError(str(e)) from None
     if overrides:
         model = _with_config(model, dataclasses.replace(model.config, **overrides))
     check_normalisation(init, mean, var, model, str(data_dir))

@@ -2,14 +2,15 @@
 that training never reads HDF5 in its hot loop, and the 32-step windows served from it.
 
 Cache format (one directory `windows-<key>` per set of inputs, written as a tmp dir then renamed):
-* `obs.npy` float32 (Σ(T+1), 206): GPT observations, raw, every kept episode's T+1 rows back to back.
+* `obs.npy` float32 (Σ(T+1), D): GPT observations, raw, every kept episode's T+1 rows back to back, the
+  columns of one observation set (D = 206 in `full`; hmg.mocapact.observations).
 * `mean_actions.npy` float32 (ΣT, 56): the labels, T rows per episode.
 * `index.npz`: per episode `episode_obs_offset`, `episode_act_offset`, `episode_length` (int64),
   `episode_snippet`, `episode_number` (int32, the `<snippet>/<i>` group); per snippet `snippet_clip`
   (int32), `snippet_weight` (int64, clip-length up-sampling weight); per window `window_episode`
   (int32) and `window_start` (int32).
-* `meta.json`: the key (hash of the inputs), the inputs, clip ids, snippet names and counts, and the
-  build's throughput: `input_bytes`, `seconds`, `workers` (not part of the key).
+* `meta.json`: the key (hash of the inputs, the set's observables among them), the inputs, clip ids,
+  snippet names and counts, and the build's throughput: `input_bytes`, `seconds`, `workers` (not part of the key).
 
 The build holds a few episodes per process whatever the input size: each episode's rows go to their
 precomputed offsets by positioned writes, and the per-window index is written in chunks.
@@ -36,9 +37,10 @@ from tqdm import tqdm
 
 from hmg.io import reclaim_temporaries, temporary_sibling
 from hmg.mocapact import h5
+from hmg.mocapact import observations as obs_sets
 from hmg.mocapact.dataset import clip_files, describe, describe_clip, kept_episodes
 from hmg.mocapact.h5 import METRICS_FILE, DataError
-from hmg.mocapact.layout import ACT_DIM, CONTEXT, GPT_OBSERVABLES, OBS_DIM
+from hmg.mocapact.layout import ACT_DIM, CONTEXT
 from hmg.processes import die_with_parent
 
 CACHE_FORMAT = 2  # 2: fractions counted over S+R
@@ -47,14 +49,14 @@ WINDOW_CHUNK = 4096  # episodes per chunk of the per-window index (a few MB of i
 log = logging.getLogger(__name__)
 
 
-def _cache_key(data_dir: Path, clips: list[str], fraction: float) -> str:
+def _cache_key(data_dir: Path, clips: list[str], fraction: float, observations: str) -> str:
     files = [(c, (p := data_dir / f"{c}.hdf5").stat().st_size, p.stat().st_mtime_ns) for c in clips]
     inputs = {
         "format": CACHE_FORMAT,
         "data_dir": str(data_dir.resolve()),
         "fraction": fraction,
         "context": CONTEXT,
-        "observables": GPT_OBSERVABLES,
+        "observables": obs_sets.observables(observations),
         "files": files,
     }
     return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
@@ -70,6 +72,8 @@ class _ClipTask:
     obs_start: int
     """Byte offset of row 0 in `obs_file` (after the .npy header); `act_start` likewise."""
     act_start: int
+    kept: np.ndarray
+    """The observation set's columns of the GPT's 206."""
     snippets: tuple[str, ...]
     """The clip's snippet names; then one entry per kept episode in the arrays below."""
     snippet: np.ndarray
@@ -114,7 +118,8 @@ def _copy_clip(task: _ClipTask) -> int:
                 snippet, i, T = task.snippets[n], int(i), int(T)
                 datasets = h5.episode_datasets(f, task.path, snippet, i, T, columns)
                 obs, act = h5.read_episode_values(task.path, snippet, i, T, columns, datasets)
-                _pwrite(obs_fd, obs, task.obs_start + int(obs_row) * OBS_DIM * FLOAT32.itemsize)
+                obs = obs[:, task.kept]
+                _pwrite(obs_fd, obs, task.obs_start + int(obs_row) * obs.shape[1] * FLOAT32.itemsize)
                 _pwrite(act_fd, act, task.act_start + int(act_row) * ACT_DIM * FLOAT32.itemsize)
                 read += sum(d.nbytes for d in datasets)
     finally:
@@ -163,8 +168,10 @@ def build_cache(
     progress: bool = True,
     made: list[Path] | None = None,
     workers: int = 1,
+    observations: str = obs_sets.FULL,
 ) -> Path:
-    """Build (or reuse) the window cache of `clips` (default: all) at `fraction`; return its directory.
+    """Build (or reuse) the window cache of `clips` (default: all) at `fraction`, with the columns of an
+    observation set (hmg.mocapact.observations); return its directory.
 
     The directory is `cache_dir/windows-<key>`, the key hashing the inputs (including each file's size
     and mtime, so rewritten data gets a new cache). `workers` processes copy whole clip files, each
@@ -179,7 +186,7 @@ def build_cache(
     reclaim_temporaries(cache_dir)  # a killed build's, even where another build finished the cache
     infos = describe(data_dir, clips, check_episodes=False)
     clips = [c.clip_id for c in infos]
-    key = _cache_key(data_dir, clips, fraction)
+    key = _cache_key(data_dir, clips, fraction, observations)
     final = cache_dir / f"windows-{key}"
     if (final / "meta.json").is_file() and json.loads((final / "meta.json").read_text())["key"] == key:
         return final
@@ -198,7 +205,8 @@ def build_cache(
     try:
         with temporary_sibling(final) as tmp:  # a dead build's temporary is reclaimed first
             tmp.mkdir()
-            obs_start = _preallocate(tmp / "obs.npy", int(length.sum() + len(length)), OBS_DIM)
+            kept = obs_sets.columns(observations)
+            obs_start = _preallocate(tmp / "obs.npy", int(length.sum() + len(length)), len(kept))
             act_start = _preallocate(tmp / "mean_actions.npy", int(length.sum()), ACT_DIM)
             bounds = np.searchsorted(snippet_clip[episode_snippet], np.arange(len(infos) + 1))  # episodes by clip
             local = episode_snippet - np.searchsorted(snippet_clip, snippet_clip)[episode_snippet]  # snippet in clip
@@ -209,6 +217,7 @@ def build_cache(
                     tmp / "mean_actions.npy",
                     obs_start,
                     act_start,
+                    kept,
                     tuple(s.name for s in c.snippets),
                     *(a[lo:hi] for a in (local, episode_number, length, obs_offset, act_offset)),
                 )
@@ -245,6 +254,7 @@ def build_cache(
                 "format": CACHE_FORMAT,
                 "data_dir": str(data_dir.resolve()),
                 "fraction": fraction,
+                "observations": observations,
                 "clips": clips,
                 "snippets": [s.name for s in snippets],
                 "episodes": len(length),
@@ -295,12 +305,14 @@ class WindowDataset:
     def __init__(self, cache: str | Path, target: str = "actions", upsample: bool = False) -> None:
         if target not in ("actions", "next_obs"):
             raise ValueError(f"target is {target!r}, expected 'actions' or 'next_obs'")
-        cache = Path(cache)
+        self.cache = cache = Path(cache)
         self.meta = json.loads((cache / "meta.json").read_text())
         index = dict(np.load(cache / "index.npz"))
         self.obs = np.load(cache / "obs.npy", mmap_mode="r")
         self.mean_actions = np.load(cache / "mean_actions.npy", mmap_mode="r")
         self.target, self.index = target, index
+        self.observations = self.meta.get("observations", obs_sets.FULL)
+        """The observation set of its columns (hmg.mocapact.observations)."""
         episode, start = index["window_episode"], index["window_start"].astype(np.int64)
         self.obs_rows = index["episode_obs_offset"][episode] + start
         self.act_rows = index["episode_act_offset"][episode] + start
@@ -323,7 +335,7 @@ class WindowDataset:
         return indices if self.cum_weights is None else np.searchsorted(self.cum_weights, indices, side="right")
 
     def batch(self, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(obs [B, 32, 206], target [B, 32, 56 or 206]) float32 for an index array."""
+        """(obs [B, 32, D], target [B, 32, 56 or D]) float32 for an index array (D: the set's dims, 206 in full)."""
         w = self.window_ids(indices)
         rows = self.obs_rows[w][:, None] + self._steps
         if self.target == "next_obs":
@@ -335,9 +347,12 @@ class WindowDataset:
         return obs[0], target[0]
 
 
-def normalisation_stats(data_dir: str | Path, cache: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """float32 (206,) mean and variance of the GPT dims: `dataset_metrics.npz` selected by the GPT
-    columns of the first clip file, or, without that file, computed over the cache's observation rows."""
+def normalisation_stats(
+    data_dir: str | Path, cache: str | Path | None = None, observations: str = obs_sets.FULL
+) -> tuple[np.ndarray, np.ndarray]:
+    """float32 mean and variance of an observation set's dims (206 in full): `dataset_metrics.npz` selected
+    by the GPT columns of the first clip file, or, without that file, computed over the cache's observation
+    rows (the cache must hold the same set)."""
     metrics = Path(data_dir) / METRICS_FILE
     if metrics.is_file():
         first = clip_files(data_dir)[0]
@@ -353,9 +368,12 @@ def normalisation_stats(data_dir: str | Path, cache: str | Path | None = None) -
             if a.shape != (info.proprio_dim,):
                 raise h5.bad(metrics, key, f"has shape {a.shape}, expected ({info.proprio_dim},) as in {first}")
             h5.check_finite(a[columns], metrics, key)
-        return stats[0][columns].astype(np.float32), stats[1][columns].astype(np.float32)
+        kept = columns[obs_sets.columns(observations)]
+        return stats[0][kept].astype(np.float32), stats[1][kept].astype(np.float32)
     if cache is None:
         raise DataError(f"{metrics}: file does not exist and no cache was given to compute the stats from")
+    held = json.loads((Path(cache) / "meta.json").read_text()).get("observations", obs_sets.FULL)
+    obs_sets.check_same_set(observations, held, "normalisation statistics", str(cache))
     moments, obs = h5.Moments(), np.load(Path(cache) / "obs.npy", mmap_mode="r")
     for start in range(0, len(obs), 1 << 16):
         moments.add(obs[start : start + (1 << 16)])

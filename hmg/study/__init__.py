@@ -1,5 +1,5 @@
 """The study: the steps the notebooks call, one module per step (`data`, `training`, `evaluation`, `gains`,
-`qualitative`, the closed-loop `curves`, over the `study` they all take), REPORT.md (`report`, with its
+`history`, `qualitative`, the closed-loop `curves`, over the `study` they all take), REPORT.md (`report`, with its
 `verdicts`), the recipe sweep (`calibrate`), a rerun's
 check against the committed figures (`verify`, with the data's `fingerprint`) and the figures (`plots`).
 
@@ -22,6 +22,7 @@ from hmg.study.evaluation import (
     stress_figures,
 )
 from hmg.study.gains import feedback_gains
+from hmg.study.history import context_table, copycat_table, evaluate_history, history_names
 from hmg.study.parameters import check_parameters
 from hmg.study.qualitative import qualitative_figure, qualitative_groups
 from hmg.study.report import write_report
@@ -45,16 +46,20 @@ __all__ = [
     "Study",
     "build_data",
     "check_parameters",
+    "context_table",
     "continuation_table",
+    "copycat_table",
     "curves_table",
     "data_worth",
     "dataset_size_figure",
     "episode_length_tables",
     "evaluate_curves",
+    "evaluate_history",
     "evaluate_models",
     "evaluate_scaling",
     "evaluate_stress",
     "feedback_gains",
+    "history_names",
     "humanoid_picture",
     "learning_curves_figure",
     "models_table",

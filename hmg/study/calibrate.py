@@ -147,7 +147,7 @@ def _figure(table: pd.DataFrame, push: float):
 def study_runs(study: Study) -> dict[str, int]:
     """Runs that the study trains, by kind: on Large (pretraining included), from scratch on Small or a share
     of it, fine-tuned."""
-    counts = {"large": len(study.pretraining_seeds()), "small scratch": 0, "finetune": 0}
+    counts = {"large": len(study.pretraining_runs(list(study.models))), "small scratch": 0, "finetune": 0}
     for name, spec in study.models.items():
         kind = "finetune" if spec.regime == "finetune" else "small scratch" if spec.data == "small" else "large"
         counts[kind] += len(study.seeds_of(name))

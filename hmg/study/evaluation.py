@@ -25,9 +25,12 @@ from hmg.study.watch import EvaluationClock
 
 
 # -- 04, 05, 06 evaluation ------------------------------------------------------------------------------------
-def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: RolloutConfig, keep=None) -> dict:
+def _evaluate(
+    study: Study, names, seeds, progress, condition: str, clips, cfg: RolloutConfig, keep=None, context=None
+) -> dict:
     """Records of the expert and of every (model, seed) under one protocol, keyed (name, seed, condition).
-    Saved records are reused while their protocol and the model's training record are unchanged."""
+    Saved records are reused while their protocol and the model's training record are unchanged. `context`:
+    the models' history cut to their last observations (`cut_name`), the expert's records as they are."""
     paths = study.paths
     jobs = [("expert", 0, None)] + [
         (n, s, study.run_dir(study.models[n], s)) for n in names for s in study.seeds_of(n, seeds)
@@ -35,13 +38,15 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
     out, plans = {}, {}  # the plan on MoCapAct data: one for the expert, one shared by every model
     clock = None if progress else EvaluationClock(len(jobs), f"evaluation ({condition})")
     for name, seed, model in jobs:
-        run = "expert" if model is None else model.name
+        run = "expert" if model is None else model.name if context is None else f"{model.name}-cut{context}"
         path = record_path(paths.evaluation, run, condition, cfg.seed)
+        name = name if model is None or context is None else cut_name(name, context)
         made_by = {"model": name, "run": run, "training_seed": None if model is None else seed}
         made_by |= {"protocol": condition, "rollout_seed": cfg.seed}
         config = {
             "protocol": asdict(cfg),
             "trained": None if model is None else json.loads((model / "record.json").read_text()),
+            **({} if model is None or context is None else {"context": context}),
         }
         if not (path.exists() and load_meta(path).get("config") == config):
             if clock:
@@ -55,6 +60,7 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
                 cfg,
                 progress=progress,
                 desc=f"{name} s{seed} {condition}",
+                context=None if model is None else context,
                 **plans[model is None],
             )
             if keep is not None:
@@ -64,9 +70,17 @@ def _evaluate(study: Study, names, seeds, progress, condition: str, clips, cfg: 
     return out
 
 
-def evaluate_models(study: Study, names, seeds=None, splits=("train", "val"), progress: bool = True) -> dict:
+def cut_name(name: str, context: int) -> str:
+    """A model evaluated with its history cut to its last `context` observations (no training)."""
+    return f"{name} cut to {context}"
+
+
+def evaluate_models(
+    study: Study, names, seeds=None, splits=("train", "val"), progress: bool = True, context: int | None = None
+) -> dict:
     """The paper's protocol: records of every (model, seed, split) and of the expert, keyed
-    (name, seed, split); `study.train_prompts` / `val_prompts` episodes per behaviour."""
+    (name, seed, split); `study.train_prompts` / `val_prompts` episodes per behaviour. `context`: each
+    model's history cut to that many observations, keyed `cut_name(name, context)`."""
     out = {}
     for split in splits:
         prompts = study.config.train_prompts if split == "train" else study.config.val_prompts
@@ -79,6 +93,7 @@ def evaluate_models(study: Study, names, seeds=None, splits=("train", "val"), pr
                 split,
                 study.clips([split]),
                 study.params.rollout_config(episodes_per_clip=prompts),
+                context=context,
             )
         )
     return out

@@ -17,7 +17,7 @@ from hmg.study.study import Study
 
 # -- 07 qualitative ---------------------------------------------------------------------------------------------
 def qualitative_groups(study: Study) -> list[str]:
-    """What 07_qualitative renders: three in-place and three stepping families of the embedded data, or the
+    """What 08_qualitative renders: three in-place and three stepping families of the embedded data, or the
     first three validation clips of MoCapAct data (whose clips have no family)."""
     if study.linked:
         return read_split(study.paths.dataset("large"), "val")[:3]

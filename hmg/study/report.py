@@ -14,7 +14,7 @@ from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
 from hmg.paths import ROOT
-from hmg.study import verdicts
+from hmg.study import history, verdicts
 from hmg.study.evaluation import interval, per_seed, pooled, stress_tables
 from hmg.study.study import MODELS, Study
 from hmg.study.training import training_rule
@@ -79,6 +79,7 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         *_curves(x, claims),
         *_stress_protocol(x, claims),
         *_prediction_scores(x),
+        *history.report_section(x.study, claims, {n: x.read(n) for n in ("context", "copycat")}),
         "## The paper's claims, and ours",
         "",
         '*supported*: the direction the claim states and p < 0.05 (for "about as long" and "at least as good": '
@@ -482,6 +483,7 @@ def _claims(x: _Inputs) -> Claims:
         claims.compare(
             "context_robust", "push", "all", "MoCapAct-Large", "Memoryless-Large", pushes, standing, "standing"
         )
+    history.history_claims(claims, x.study, records)
     claims.gate()
     verdicts.gate_on_convergence(claims, x.study)
     return claims

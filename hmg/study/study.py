@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hmg.config import (
@@ -19,6 +19,7 @@ from hmg.evaluate.rollout import plan_release
 from hmg.io import reclaim_temporaries
 from hmg.mocapact import h5
 from hmg.mocapact.dataset import clip_files, clip_frames, read_split
+from hmg.mocapact.layout import CONTEXT
 from hmg.paths import RunPaths
 from hmg.sim import collect
 
@@ -31,6 +32,10 @@ class ModelSpec:
     fraction: float = 1.0
     context: int | None = None
     """1: the memoryless baseline (the same GPT, one observation of context)."""
+    observations: str = "full"
+    """The observation set (hmg.mocapact.observations)."""
+    history_dropout: float = 0.0
+    """History dropout in training (TrainConfig.history_dropout)."""
 
 
 MODELS = {
@@ -43,6 +48,11 @@ MODELS = {
 }
 MAIN = ("HMG", "MoCapAct-Large", "MoCapAct-Small")
 PRETRAIN = ModelSpec("pretrain", "large")
+
+
+def pretraining_spec(spec: ModelSpec) -> ModelSpec:
+    """The pretraining run that a fine-tuned model starts from: on Large, in the model's observation set."""
+    return replace(PRETRAIN, observations=spec.observations)
 
 
 @functools.lru_cache
@@ -75,13 +85,29 @@ class Study:
     @property
     def models(self) -> dict[str, ModelSpec]:
         """The named models (MODELS), then the scaling curve's other sizes (`Scratch-<r>`, `HMG-<r>`: r
-        rollouts per snippet)."""
+        rollouts per snippet), then the history study's (`history_models`)."""
         out = dict(MODELS)
         for regime, sizes in (("scratch", self.config.scaling_rollouts), ("finetune", self.config.finetune_rollouts)):
             for r in sizes:
                 spec = self.sized(regime, r)
                 if spec not in out.values():
                     out[f"{'Scratch' if regime == 'scratch' else 'HMG'}-{r:g}"] = spec
+        return out | self.history_models
+
+    @property
+    def history_models(self) -> dict[str, ModelSpec]:
+        """Does the history help? The GPT on Large at the other contexts of the curve (`Context-<k>`), the
+        models without the reduced observation set's channels (`<model>-<set>`: MoCapAct-Large, the memoryless
+        GPT and HMG, pretrained on that set too) and MoCapAct-Large trained with history dropout."""
+        cfg, out = self.config, {}
+        for k in cfg.context_lengths:
+            if k not in (1, CONTEXT):  # 32 is MoCapAct-Large, 1 the memoryless GPT
+                out[f"Context-{k}"] = ModelSpec("scratch", "large", context=k)
+        if cfg.reduced_observations:
+            for name in ("MoCapAct-Large", "Memoryless-Large", "HMG"):
+                out[f"{name}-{cfg.reduced_observations}"] = replace(MODELS[name], observations=cfg.reduced_observations)
+        if cfg.history_dropout:
+            out["History-dropout-Large"] = replace(MODELS["MoCapAct-Large"], history_dropout=cfg.history_dropout)
         return out
 
     def sized(self, regime: str, rollouts: float) -> ModelSpec:
@@ -142,6 +168,8 @@ class Study:
             return tuple(seeds)
         if name == "MoCapAct-Large":
             return self.config.large_seeds or self.config.seeds
+        if name.startswith("Context-") and self.config.context_seeds:
+            return self.config.context_seeds
         return self.config.seeds if name in MAIN else self.config.ablation_seeds
 
     def pretraining_of(self, seed: int) -> int:
@@ -153,16 +181,24 @@ class Study:
         """The pretraining runs that the fine-tuned models of `names` start from (None: all of them)."""
         if names is None:
             return self.config.pretrain_seeds
+        return tuple(dict.fromkeys(s for _, s in self.pretraining_runs(names, seeds)))
+
+    def pretraining_runs(self, names, seeds=None) -> list[tuple[ModelSpec, int]]:
+        """(pretraining spec, seed) of every run that the fine-tuned models of `names` start from, in the
+        order of `pretrain_seeds` (a model of another observation set is pretrained on that set)."""
         used = {
-            self.pretraining_of(s)
+            (pretraining_spec(self.models[n]), self.pretraining_of(s))
             for n in names
             if self.models[n].regime == "finetune"
             for s in self.seeds_of(n, seeds)
         }
-        return tuple(s for s in self.config.pretrain_seeds if s in used)
+        return sorted(used, key=lambda run: (run[0].observations != PRETRAIN.observations, run[0].observations, run[1]))
 
     def run_dir(self, spec: ModelSpec, seed: int) -> Path:
-        return self.paths.models / run_name(spec.regime, spec.data, spec.fraction, spec.context, seed)
+        name = run_name(
+            spec.regime, spec.data, spec.fraction, spec.context, seed, spec.observations, spec.history_dropout
+        )
+        return self.paths.models / name
 
     def train_config(self, spec: ModelSpec, seed: int, **extra) -> TrainConfig:
         """A model's training configuration: the scale's parameters, then the model's own, then `extra`
@@ -170,8 +206,12 @@ class Study:
         overrides = {"data": spec.data, "fraction": spec.fraction, "seed": seed, **extra}
         if spec.context is not None:
             overrides["context"] = spec.context
+        if spec.observations != PRETRAIN.observations:
+            overrides["observations"] = spec.observations
+        if spec.history_dropout:
+            overrides["history_dropout"] = spec.history_dropout
         if spec.regime == "finetune":
-            overrides.setdefault("init", str(self.run_dir(PRETRAIN, self.pretraining_of(seed))))
+            overrides.setdefault("init", str(self.run_dir(pretraining_spec(spec), self.pretraining_of(seed))))
         return self.params.train_config(spec.regime, **overrides)
 
     def clips(self, splits) -> dict[str, int]:

@@ -39,9 +39,9 @@ def train_models(study: Study, names, seeds=None, progress: bool = True) -> list
     """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (first the
     pretraining runs that the fine-tuned models start from). Finished runs are only read."""
     jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
-    pretraining = study.pretraining_seeds(names, seeds)
+    pretraining = study.pretraining_runs(names, seeds)
     if pretraining:
-        train_pretraining(study, pretraining, progress)
+        _train_runs(study, pretraining, progress, "pretraining runs")
     results = _train_runs(study, [(study.models[n], s) for n, s in jobs], progress, "training runs")
     return [{"model": n, "seed": s, **r} for (n, s), r in zip(jobs, results)]
 

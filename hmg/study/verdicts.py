@@ -39,6 +39,11 @@ CLAIMS = {
     "pretraining_continuation": "Ours: pretraining helps the continuation (HMG closer to the reference than Small)",
     "small_robust_to_noise": "Ours: MoCapAct-Small is more robust to execution noise than MoCapAct-Large",
     "more_data_helps_scratch": "Ours: from scratch, the larger the training set the longer the episodes (rank trend)",
+    "context_helps": "Ours: the GPT with 32 observations of context outlasts the same GPT with one, on the same data",
+    "copycat": "Ours: the memoryless GPT's lead closes when the past-action channel is removed or the history is "
+    "dropped out in training",
+    "partial_observability": "Ours: the reduced observation set (study.reduced_observations) costs nothing in closed "
+    "loop (not significantly shorter), from scratch and for HMG",
 }
 # Claims about data efficiency only mean something where more data helps from scratch on the same measure.
 GATED_ON_PREMISE = ("data_efficiency", "fractions_between")
@@ -50,6 +55,7 @@ PROTOCOLS = {
     "scores": "motion prediction scores",
     "curves (fine-tuning)": "closed-loop curves, fine-tuning steps",
     "curves (with pretraining)": "closed-loop curves, pretraining steps added",
+    "context gap": "the paper's protocol: the memoryless GPT's lead over context 32",
 }
 
 
