@@ -11,11 +11,13 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "hmg"
 
-# Lower ranks never import higher ones. The format's constants sit under the configuration, whose
-# sections are checked against them; sim and learn are siblings that never import each other.
+# Lower ranks never import higher ones. The format's constants (its layout and the observation sets drawn
+# from it) sit under the configuration, whose sections are checked against them; sim and learn are siblings
+# that never import each other.
 RANK = {
     "hmg": 0,
     "hmg.mocapact.layout": 0,
+    "hmg.mocapact.observations": 0,
     "hmg.io": 0,
     "hmg.paths": 0,
     "hmg.seeding": 0,

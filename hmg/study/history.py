@@ -384,6 +384,20 @@ def _reading(study: Study, claims: pd.DataFrame) -> list[str]:
     if len(cuts):
         listed = ", ".join(f"{r.mean_length_s:.2f} s at {r.context}" for r in cuts.itertuples())
         out.append(f"{LARGE} with its history cut without training: {listed}.")
+        one = cuts[cuts["context"] == 1]
+        if len(one) and {LARGE, MEMORYLESS} <= set(by_point.index):
+            lead = by_point.loc[MEMORYLESS, "mean_length_s"] - by_point.loc[LARGE, "mean_length_s"]
+            gained = one["mean_length_s"].iloc[0] - by_point.loc[LARGE, "mean_length_s"]
+            if lead > 0:
+                reading = (
+                    "most of what costs is the history it sees in closed loop, not the one-step map it learnt"
+                    if gained >= lead / 2
+                    else "the one-step map it learnt, not only the history it sees, makes the difference"
+                )
+                out.append(
+                    f"Cut to its present observation, {LARGE} gains {gained:.2f} s of the memoryless GPT's "
+                    f"{lead:.2f}-s lead ({gained / lead:.0%}) without any training: {reading}."
+                )
     copycat_path = figures / "copycat.csv"
     if copycat_path.exists():
         copy = pd.read_csv(copycat_path).set_index("model")
@@ -394,6 +408,10 @@ def _reading(study: Study, claims: pd.DataFrame) -> list[str]:
                 f"({r['share on previous step']:.1%} on the previous step, {r['share on past activation']:.1%} on "
                 "past actuator activations, the channel through which the executed actions can be read)."
             )
+        others = [m for m in copy.index if m != LARGE and pd.notna(copy.loc[m, "share on past"])]
+        if others:
+            listed = ", ".join(f"{m} {copy.loc[m, 'share on past']:.1%}" for m in others)
+            out.append(f"The share on the past elsewhere: {listed}.")
         linear = [m for m in copy.index if m.startswith("linear in the last")]
         if linear and LARGE in copy.index:
             best = min(linear, key=lambda m: copy.loc[m, "val MSE (last position)"])

@@ -184,8 +184,8 @@ class Study:
         return tuple(dict.fromkeys(s for _, s in self.pretraining_runs(names, seeds)))
 
     def pretraining_runs(self, names, seeds=None) -> list[tuple[ModelSpec, int]]:
-        """(pretraining spec, seed) of every run that the fine-tuned models of `names` start from, in the
-        order of `pretrain_seeds` (a model of another observation set is pretrained on that set)."""
+        """(pretraining spec, seed) of every run that the fine-tuned models of `names` start from, the full
+        observation set's first, then by seed (a model of another observation set is pretrained on that set)."""
         used = {
             (pretraining_spec(self.models[n]), self.pretraining_of(s))
             for n in names
