@@ -31,7 +31,6 @@ from hmg.mocapact.dataset import read_split
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP
 from hmg.study.evaluation import cut_name, evaluate_models, interval, per_seed, seed_groups
 from hmg.study.study import Study
-from hmg.study.training import train_models
 
 LARGE, MEMORYLESS = "MoCapAct-Large", "Memoryless-Large"
 OFFLINE_WINDOWS = 2048  # validation windows of the offline errors (the same for every model of a set)
@@ -52,11 +51,6 @@ def trained_contexts(study: Study) -> dict[int, str]:
     """The curve's trained points: context -> model."""
     others = {k: f"Context-{k}" for k in study.config.context_lengths if k not in (1, CONTEXT)}
     return dict(sorted({1: MEMORYLESS, CONTEXT: LARGE, **others}.items()))
-
-
-def train_history(study: Study, seeds=None, progress: bool = True) -> list[dict]:
-    """The history study's runs (MoCapAct-Large and the memoryless GPT are the study's own)."""
-    return train_models(study, history_names(study), seeds, progress)
 
 
 def evaluate_history(study: Study, seeds=None, progress: bool = True) -> dict:
@@ -81,7 +75,7 @@ def _val_windows(study: Study, observations: str, n: int) -> tuple[WindowDataset
 
 
 def _model(study: Study, name: str, seed: int):
-    """A model's best checkpoint, refused on data of another set by the callers' `check_same_set`."""
+    """A model's best checkpoint, in evaluation mode."""
     return model_from_checkpoint(study.run_dir(study.models[name], seed)).eval()
 
 
