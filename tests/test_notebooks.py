@@ -149,7 +149,10 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     assert (figures / "scaling.png").exists() and (figures / "feedback_gains.md").exists()
     # Does the history help? The context curve (trained and cut points), the copycat measures and their claims.
     context = pd.read_csv(figures / "context.csv")
-    assert set(zip(context.context, context.kind)) == {(1, "trained"), (8, "trained"), (32, "trained"), (8, "cut")}
+    assert set(zip(context.context, context.kind)) == {
+        (1, "trained"), (8, "trained"), (32, "trained"), (8, "cut"), (1, "trained, no_activation"),
+        (32, "trained, no_activation"), (32, "history dropout"),
+    }  # fmt: skip
     assert {"val MSE (last position)", "val MSE (all positions)", "continuation (rad)", "squat (s)"} <= set(context)
     assert (context.low <= context.mean_length_s).all() and (context.mean_length_s <= context.high).all()
     assert (figures / "context.png").exists()

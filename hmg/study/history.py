@@ -190,9 +190,18 @@ def copycat_table(study: Study, seeds=None) -> pd.DataFrame:
 
 # -- the context-length curve ----------------------------------------------------------------------------------
 def context_points(study: Study) -> list[tuple[str, str, int, str]]:
-    """(point, model, context, kind) of the curve: trained at each context, then MoCapAct-Large cut."""
+    """(point, model, context, kind) of the curve: trained at each context, MoCapAct-Large cut, then the
+    ablation's two contexts without the reduced set's channels and the remedy at 32."""
+    cfg = study.config
     points = [(name, name, k, "trained") for k, name in trained_contexts(study).items()]
-    return points + [(cut_name(LARGE, k), LARGE, k, "cut") for k in sorted(study.config.context_cuts)]
+    points += [(cut_name(LARGE, k), LARGE, k, "cut") for k in sorted(cfg.context_cuts)]
+    if cfg.reduced_observations:
+        for k, name in ((1, MEMORYLESS), (CONTEXT, LARGE)):
+            reduced = f"{name}-{cfg.reduced_observations}"
+            points.append((reduced, reduced, k, f"trained, {cfg.reduced_observations}"))
+    if cfg.history_dropout:
+        points.append(("History-dropout-Large", "History-dropout-Large", CONTEXT, "history dropout"))
+    return points
 
 
 def context_table(study: Study, records: dict, seeds=None) -> pd.DataFrame:
@@ -233,11 +242,12 @@ def context_table(study: Study, records: dict, seeds=None) -> pd.DataFrame:
         study.figures,
         "context",
         f"The context-length curve, scale `{study.scale}`: the GPT trained on Large at each context (`trained`; "
-        f"{LARGE} is 32, {MEMORYLESS} 1) and {LARGE} with its history cut to its last k observations without "
-        "training (`cut`). Validation MSE on fixed validation windows at the last position and over all positions; "
-        "the paper's protocol on validation behaviours (mean episode, 95 % interval over seeds and episodes); the "
-        f"continuation error over {study.config.continuation_seconds:g} s; the mean episode per family (stepping: "
-        f"{stepping or 'none'}). One seed where `seeds` says 1.",
+        f"{LARGE} is 32, {MEMORYLESS} 1), {LARGE} with its history cut to its last k observations without "
+        "training (`cut`), the two contexts trained without the reduced observation set's channels and the "
+        "context 32 trained with history dropout. Validation MSE on fixed validation windows at the last position "
+        "and over all positions; the paper's protocol on validation behaviours (mean episode, 95 % interval over "
+        f"seeds and episodes); the continuation error over {study.config.continuation_seconds:g} s; the mean "
+        f"episode per family (stepping: {stepping or 'none'}). One seed where `seeds` says 1.",
     )
     if len(table):
         save_figure(_context_figure(study, table), study.figures, "context")
@@ -246,7 +256,14 @@ def context_table(study: Study, records: dict, seeds=None) -> pd.DataFrame:
 
 def _context_figure(study: Study, table: pd.DataFrame):
     fig, (ax_len, ax_mse) = plt.subplots(1, 2, figsize=(9, 3.6))
-    for kind, style, label in (("trained", "o-", "trained at context k"), ("cut", "s--", f"{LARGE} cut to k")):
+    reduced = study.config.reduced_observations
+    series = (
+        ("trained", "o-", "trained at context k"),
+        ("cut", "s--", f"{LARGE} cut to k"),
+        (f"trained, {reduced}", "^:", f"trained at k, {reduced}"),
+        ("history dropout", "D", f"history dropout {study.config.history_dropout:g}"),
+    )
+    for kind, style, label in series:
         part = table[table["kind"] == kind].sort_values("context")
         if kind == "cut":  # the cut curve ends at the model itself
             part = pd.concat([part, table[table["point"] == LARGE]])
