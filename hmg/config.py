@@ -356,7 +356,10 @@ class StudyConfig:
     continuation_seconds: float = 3.0
     """The continuation metric: joint error to the reference over this long after the prompt."""
     gain_windows: int = 256
-    """Validation windows of the feedback gains (‖∂a/∂o‖; one backward pass per action dimension)."""
+    """Validation windows of the feedback gains (‖∂a/∂o‖; one backward pass per action dimension), and of the
+    history study's gradient shares."""
+    offline_windows: int = 2048
+    """Validation windows of the history study's offline errors (the same for every model of a set)."""
     scaling_rollouts: tuple[float, ...] = ()
     """The data-scaling curve: rollouts per snippet (start- and random-start ones together) of each
     from-scratch size, nested subsets of Large (Small and Large among them); empty: no curve."""
@@ -398,7 +401,7 @@ class StudyConfig:
                 (_distinct(v) and all(r > 0 for r in v), f"{k}: {v}, expected distinct rollout counts > 0")
                 for k, v in (("scaling_rollouts", self.scaling_rollouts), ("finetune_rollouts", self.finetune_rollouts))
             ),
-            *positive(self, "push_seconds", "continuation_seconds", "gain_windows"),
+            *positive(self, "push_seconds", "continuation_seconds", "gain_windows", "offline_windows"),
             (
                 all(0 < k and CONTEXT % k == 0 for k in (*self.context_lengths, *self.context_cuts)),
                 f"context_lengths, context_cuts: {self.context_lengths}, {self.context_cuts}, expected divisors of "

@@ -21,6 +21,7 @@ study: {seeds: [0], ablation_seeds: [0], jobs: 1, train_prompts: 1, val_prompts:
         curve_prompts: 1, push_seconds: 0.6, long_seconds: 4.0, stress_prompts: 1, continuation_seconds: 0.6,
         scaling_rollouts: [1, 2, 4], finetune_rollouts: [1, 2],
         gain_windows: 8,          # 56 backward passes of the 57 M GPT per model: 8 windows, not 256
+        offline_windows: 64,      # the history study's offline errors: forward passes of the 57 M GPT
         context_cuts: [16], reduced_observations: no_activation}  # the history study's path, not its curve
 calibration:
   jobs: 1

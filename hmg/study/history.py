@@ -33,8 +33,6 @@ from hmg.study.evaluation import cut_name, evaluate_models, interval, per_seed, 
 from hmg.study.study import Study
 
 LARGE, MEMORYLESS = "MoCapAct-Large", "Memoryless-Large"
-OFFLINE_WINDOWS = 2048  # validation windows of the offline errors (the same for every model of a set)
-GRADIENT_WINDOWS = 256  # ... of the gradient shares (one backward pass per action dimension)
 DECODER_WINDOWS = 20_000  # training windows that fit the activation-only predictors
 RESAMPLES = 2000
 
@@ -85,7 +83,7 @@ def offline_errors(study: Study, name: str, seed: int, context: int | None = Non
     its own observation set; `context` cuts what each position sees to its last observations, as the
     rollout's cut does (None: the model's block size)."""
     model = _model(study, name, seed)
-    val, idx = _val_windows(study, model.config.observations, OFFLINE_WINDOWS)
+    val, idx = _val_windows(study, model.config.observations, study.config.offline_windows)
     obs_sets.check_same_set(model.config.observations, val.observations, name, str(val.cache))
     k = context or model.config.block_size
     last = every = 0.0
@@ -102,7 +100,7 @@ def gradient_shares(study: Study, name: str, seed: int) -> np.ndarray:
     previous step alone, on past `actuator_activation`): ∂a_T/∂o_t over all 56 actions, o in units of each
     dimension's normalisation std, Frobenius norms squared, over the model's context."""
     model = _model(study, name, seed)
-    val, idx = _val_windows(study, model.config.observations, GRADIENT_WINDOWS)
+    val, idx = _val_windows(study, model.config.observations, study.config.gain_windows)
     obs_sets.check_same_set(model.config.observations, val.observations, name, str(val.cache))
     x = torch.from_numpy(val.batch(idx)[0][:, -model.config.block_size :]).requires_grad_(True)
     actions = model.forward_last(x)
@@ -131,7 +129,7 @@ def activation_predictors(study: Study, lags=(2, CONTEXT)) -> list[dict]:
     train = WindowDataset(build_cache(data_dir, study.paths.cache, read_split(data_dir, "train"), progress=False))
     rng = np.random.default_rng(0)
     fit_obs, fit_act = train.batch(np.sort(rng.choice(len(train), min(DECODER_WINDOWS, len(train)), replace=False)))
-    val, idx = _val_windows(study, obs_sets.FULL, OFFLINE_WINDOWS)
+    val, idx = _val_windows(study, obs_sets.FULL, study.config.offline_windows)
     val_obs, val_act = val.batch(idx)
     rows = []
     for lag in lags:
@@ -179,11 +177,12 @@ def copycat_table(study: Study, seeds=None) -> pd.DataFrame:
         "copycat",
         f"How much of the present action comes from the past, scale `{study.scale}`: for each GPT with history, the "
         "share of ‖∂a_T/∂o_t‖² (all 56 actions; inputs in units of their normalisation std) on past positions t < T, "
-        f"on the previous step alone and on the past of `actuator_activation` ({GRADIENT_WINDOWS} validation windows "
-        "per seed, 95 % interval over windows); validation MSE at the last position on fixed windows, seeds "
-        "averaged. Below: predictors that only read the executed actions off the past activations (per actuator, "
-        "linear, fitted on Large's training windows) and the clean previous label repeated. The activations follow "
-        "the executed, noisy actions; the labels are the expert's clean ones.",
+        "on the previous step alone and on the past of `actuator_activation` "
+        f"({study.config.gain_windows} validation windows per seed, 95 % interval over windows); validation MSE "
+        "at the last position on fixed windows, seeds averaged. Below: predictors that only read the executed "
+        "actions off the past activations (per actuator, linear, fitted on Large's training windows) and the clean "
+        "previous label repeated. The activations follow the executed, noisy actions; the labels are the expert's "
+        "clean ones.",
     )
     return table
 
