@@ -22,7 +22,7 @@ study: {seeds: [0], ablation_seeds: [0], jobs: 1, train_prompts: 1, val_prompts:
         scaling_rollouts: [1, 2, 4], finetune_rollouts: [1, 2],
         gain_windows: 8,          # 56 backward passes of the 57 M GPT per model: 8 windows, not 256
         offline_windows: 64,      # the history study's offline errors: forward passes of the 57 M GPT
-        context_cuts: [16], reduced_observations: no_activation}  # the history study's path, not its curve
+        context_cuts: [16]}       # the history study's path (a cut, its tables, the report), not its runs: CI's time
 calibration:
   jobs: 1
   budgets: [5]
