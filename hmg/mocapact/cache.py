@@ -118,7 +118,8 @@ def _copy_clip(task: _ClipTask) -> int:
                 snippet, i, T = task.snippets[n], int(i), int(T)
                 datasets = h5.episode_datasets(f, task.path, snippet, i, T, columns)
                 obs, act = h5.read_episode_values(task.path, snippet, i, T, columns, datasets)
-                obs = obs[:, task.kept]
+                if len(task.kept) != obs.shape[1]:  # the full set keeps every column: no copy
+                    obs = obs[:, task.kept]
                 _pwrite(obs_fd, obs, task.obs_start + int(obs_row) * obs.shape[1] * FLOAT32.itemsize)
                 _pwrite(act_fd, act, task.act_start + int(act_row) * ACT_DIM * FLOAT32.itemsize)
                 read += sum(d.nbytes for d in datasets)

@@ -77,11 +77,23 @@ def _model(study: Study, name: str, seed: int):
     return model_from_checkpoint(study.run_dir(study.models[name], seed)).eval()
 
 
-@torch.no_grad()
+_OFFLINE: dict[tuple, tuple[float, float]] = {}  # the context table and the copycat table ask for the same runs
+
+
 def offline_errors(study: Study, name: str, seed: int, context: int | None = None) -> tuple[float, float]:
     """(validation MSE at the last position, over all positions) of a model on fixed validation windows of
     its own observation set; `context` cuts what each position sees to its last observations, as the
-    rollout's cut does (None: the model's block size)."""
+    rollout's cut does (None: the model's block size). Computed once per checkpoint (as it is on disk),
+    context and window count."""
+    best = study.run_dir(study.models[name], seed) / "best.pt"
+    key = (str(best), best.stat().st_mtime_ns, context, study.config.offline_windows)
+    if key not in _OFFLINE:
+        _OFFLINE[key] = _offline_errors(study, name, seed, context)
+    return _OFFLINE[key]
+
+
+@torch.no_grad()
+def _offline_errors(study: Study, name: str, seed: int, context: int | None) -> tuple[float, float]:
     model = _model(study, name, seed)
     val, idx = _val_windows(study, model.config.observations, study.config.offline_windows)
     obs_sets.check_same_set(model.config.observations, val.observations, name, str(val.cache))
