@@ -326,7 +326,7 @@ class StudyConfig:
     seeds: tuple[int, ...] = (0,)
     """Training seeds of HMG and MoCapAct-Small (the two sides of the data-efficiency claim)."""
     large_seeds: tuple[int, ...] = ()
-    """Training seeds of MoCapAct-Large (empty: `seeds`)."""
+    """Training seeds of MoCapAct-Large and of IDM-Large, the GPT on Large's pseudo-labels (empty: `seeds`)."""
     pretrain_seeds: tuple[int, ...] = (0,)
     """Pretraining runs; fine-tuning seed s starts from pretrain_seeds[s mod their number], so that HMG's
     interval holds the pretraining's own variance."""

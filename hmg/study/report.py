@@ -12,9 +12,9 @@ import pandas as pd
 from hmg.config import LOCOMOTION_FAMILIES
 from hmg.evaluate import metrics
 from hmg.io import write_text
-from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
+from hmg.mocapact.layout import CONTEXT
 from hmg.paths import ROOT
-from hmg.study import history, verdicts
+from hmg.study import history, pseudo, verdicts
 from hmg.study.evaluation import interval, per_seed, pooled, stress_tables
 from hmg.study.study import MODELS, Study
 from hmg.study.training import training_rule
@@ -80,6 +80,7 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         *_stress_protocol(x, claims),
         *_prediction_scores(x),
         *history.report_section(x.study, claims, {n: x.read(n) for n in ("context", "copycat")}),
+        *pseudo.report_section(x.study, claims, x.records, {"idm": x.read("idm")}),
         "## The paper's claims, and ours",
         "",
         '*supported*: the direction the claim states and p < 0.05 (for "about as long" and "at least as good": '
@@ -389,14 +390,8 @@ def _claims(x: _Inputs) -> Claims:
     """The verdicts: each protocol's comparisons, the scores' claims, then the gate on the premise."""
     records, cfg, cap, present = x.records, x.study.config, x.study.params.cap_seconds, x.present
     claims = Claims(records)
-    length, standing = metrics.seconds, metrics.survived
     pushes = [f"push{p:g}" for p in cfg.pushes]
-    for protocol, split, condition, value, unit in [
-        ("paper", "val", "val", length, "s"),
-        ("paper", "train", "train", length, "s"),
-        *([("push", "all", pushes, standing, "standing")] if cfg.pushes else []),
-        *([("noise", "val", "long", length, "s")] if cfg.long_seconds else []),
-    ]:
+    for protocol, split, condition, value, unit in verdicts.closed_loop_protocols(x.study):
         pairs = [
             ("premise", "MoCapAct-Large", "MoCapAct-Small", "better"),
             ("data_efficiency", "HMG", "MoCapAct-Small", "better"),
@@ -472,8 +467,7 @@ def _claims(x: _Inputs) -> Claims:
             np.nan,
             abs(div - rdiv) > div_pm + rdiv_pm if np.isfinite(div) and np.isfinite(rdiv) else None,
         )
-    steps = round(cfg.continuation_seconds / CONTROL_TIMESTEP)
-    error = lambda recs: metrics.continuation_error(recs, steps, {})[:, 0]  # noqa: E731
+    error = verdicts.continuation_error(x.study)
     for claim, a, b in (
         ("context_matters", "MoCapAct-Large", "Memoryless-Large"),
         ("pretraining_continuation", "HMG", "MoCapAct-Small"),
@@ -481,9 +475,10 @@ def _claims(x: _Inputs) -> Claims:
         claims.compare(claim, "continuation", "val", a, b, "val", error, "rad", a_better="lower")
     if cfg.pushes:
         claims.compare(
-            "context_robust", "push", "all", "MoCapAct-Large", "Memoryless-Large", pushes, standing, "standing"
+            "context_robust", "push", "all", "MoCapAct-Large", "Memoryless-Large", pushes, metrics.survived, "standing"
         )
     history.history_claims(claims, x.study, records)
+    pseudo.pseudo_claims(claims, x.study, records)
     claims.gate()
     verdicts.gate_on_convergence(claims, x.study)
     return claims

@@ -18,9 +18,11 @@ from hmg.evaluate import metrics
 from hmg.io import save_figure, save_table
 from hmg.mocapact.dataset import describe, kept_episodes, read_split
 from hmg.study.evaluation import interval, seed_groups
-from hmg.study.study import ModelSpec, Study
+from hmg.study.study import RIVAL, ModelSpec, Study
 
 REGIMES = ("scratch", "finetune")
+PSEUDO_REGIME = "pseudo-labels"
+"""The rival's regime on the curve: trained on Large's observations, its action data Small's (hmg.study.pseudo)."""
 RESAMPLES = 2000
 
 
@@ -33,8 +35,18 @@ def transitions(study: Study, spec: ModelSpec) -> int:
 
 
 def scaling_names(study: Study) -> list[str]:
-    """Every model of the curve, scratch sizes first."""
-    return [n for regime in REGIMES for n in study.scaling_names(regime)]
+    """Every model of the curve, scratch sizes first, the rival last."""
+    return [n for regime in REGIMES for n in study.scaling_names(regime)] + [RIVAL]
+
+
+def action_transitions(study: Study, name: str) -> int:
+    """Transitions with the expert's actions that a model learnt from: its training set's, and for the rival
+    Small's, on which its inverse-dynamics model was trained."""
+    return transitions(study, study.models["MoCapAct-Small" if name == RIVAL else name])
+
+
+def regime_of(study: Study, name: str) -> str:
+    return PSEUDO_REGIME if name == RIVAL else study.models[name].regime
 
 
 def protocols(study: Study) -> dict[str, tuple[str, list[str], str]]:
@@ -52,7 +64,7 @@ def protocols(study: Study) -> dict[str, tuple[str, list[str], str]]:
 
 def scaling_table(study: Study, records: dict) -> pd.DataFrame:
     """`scaling.csv`: one row per regime, size and protocol, with 95 % intervals (seeds, then episodes)."""
-    sizes = {n: (study.models[n], transitions(study, study.models[n])) for n in scaling_names(study)}
+    sizes = {n: (study.models[n], action_transitions(study, n)) for n in scaling_names(study)}
     rows = []
     for protocol, (split, conditions, _) in protocols(study).items():
         for name, (spec, n) in sizes.items():
@@ -62,7 +74,7 @@ def scaling_table(study: Study, records: dict) -> pd.DataFrame:
             mean, low, high = interval(groups)
             rows.append(
                 {
-                    "regime": spec.regime,
+                    "regime": regime_of(study, name),
                     "model": name,
                     "rollouts_per_snippet": study.rollouts_of(spec),
                     "transitions": n,
@@ -82,7 +94,10 @@ def scaling_table(study: Study, records: dict) -> pd.DataFrame:
         "scaling",
         f"Data scaling, scale `{study.scale}`: mean episode length (s) against the training set, nested subsets of "
         "Large by rollouts per snippet, from scratch and fine-tuned from the pretraining runs (steps: the models "
-        "table); 95 % intervals over training seeds, then episodes. The paper has three points (Small, Large, HMG).",
+        f"table), and {RIVAL}, trained on Large's observations labelled by an inverse-dynamics model trained on Small "
+        "(regime `pseudo-labels`). `transitions`: those with the expert's actions that each model learnt from (for "
+        f"{RIVAL}, Small's). 95 % intervals over training seeds, then episodes. The paper has three points (Small, "
+        "Large, HMG).",
     )
     save_figure(scaling_figure(study, table), study.figures, "scaling")
     return table
@@ -93,7 +108,11 @@ def scaling_figure(study: Study, table: pd.DataFrame):
     shown = list(dict.fromkeys(table["protocol"]))
     fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.6), squeeze=False)
     for ax, protocol in zip(axes[0], shown):
-        for regime, style in (("scratch", "o-"), ("finetune", "s--")):
+        for regime, style, label in (
+            ("scratch", "o-", "from scratch"),
+            ("finetune", "s--", "pretrained, fine-tuned"),
+            (PSEUDO_REGIME, "^", "pseudo-labels (IDM on Small; Large's observations)"),
+        ):
             rows = table[(table.protocol == protocol) & (table.regime == regime)].sort_values("transitions")
             if rows.empty:
                 continue
@@ -103,17 +122,17 @@ def scaling_figure(study: Study, table: pd.DataFrame):
                 yerr=[rows.mean_length_s - rows.low, rows.high - rows.mean_length_s],
                 fmt=style,
                 capsize=3,
-                label="from scratch" if regime == "scratch" else "pretrained, fine-tuned",
+                label=label,
             )
             for r in rows.itertuples():
                 ax.annotate(
                     r.model, (r.transitions, r.mean_length_s), fontsize=6, xytext=(3, 3), textcoords="offset points"
                 )
-        ax.set(xscale="log", xlabel="training transitions", title=titles[protocol])
+        ax.set(xscale="log", xlabel="training transitions with the expert's actions", title=titles[protocol])
         ax.xaxis.set_minor_formatter(NullFormatter())  # label the decades only
         ax.grid(alpha=0.3, which="both")
     axes[0, 0].set_ylabel("mean episode length (s)")
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7)
     fig.suptitle(f"Data scaling, scale `{study.scale}` (95 % CI over seeds and episodes)", fontsize=9)
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     return fig
@@ -145,11 +164,11 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
     small = study.rollouts_of(study.models["MoCapAct-Small"])
     rng = np.random.default_rng(0)
     rows = []
-    for name in study.scaling_names("finetune"):
+    for name in [*study.scaling_names("finetune"), RIVAL]:
         groups = seed_groups(records, name, "val")
         if not groups or not all(scratch_groups):
             continue
-        n_ft = transitions(study, study.models[name])
+        n_ft = action_transitions(study, name)
         lengths = np.array([np.concatenate(g).mean() for g in scratch_groups])
         at, relation = crossing(log_n, lengths, float(np.concatenate(groups).mean()))
         draws = []
@@ -179,8 +198,9 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
         study.figures,
         "data_worth",
         f"The data worth of pretraining, scale `{study.scale}`: the from-scratch training set that lasts as long as "
-        "each fine-tuned model on the validation behaviours (the paper's protocol), interpolated on the scratch "
-        "curve in log transitions, as a multiple of the fine-tuning set (`fraction`: its share of Small). "
+        f"each fine-tuned model (and {RIVAL}, whose action data is Small) on the validation behaviours (the paper's "
+        "protocol), interpolated on the scratch curve in log transitions, as a multiple of the fine-tuning set "
+        "(`fraction`: its share of Small). "
         "relation `>`: the fine-tuned model outlasts the largest scratch size, so the multiplier is a lower bound "
         "(the largest size over the fine-tuning set), with no interval; `<`: it falls short of the smallest, an "
         "upper bound. `=`: inside the curve, with a 95 % bootstrap interval of the crossing (seeds, then episodes, "

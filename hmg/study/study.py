@@ -38,6 +38,11 @@ class ModelSpec:
     """History dropout in training (TrainConfig.history_dropout)."""
 
 
+PSEUDO_LABELLED = "idm-labelled-large"
+"""The dataset of Large's observations with an inverse-dynamics model's actions (hmg.study.pseudo), not the expert's."""
+RIVAL = "IDM-Large"
+"""The GPT cloned on PSEUDO_LABELLED: the rival use of Large's observations."""
+
 MODELS = {
     "HMG": ModelSpec("finetune", "small"),
     "MoCapAct-Large": ModelSpec("scratch", "large"),
@@ -45,6 +50,7 @@ MODELS = {
     "HMG-quarter": ModelSpec("finetune", "small", 0.25),
     "HMG-half": ModelSpec("finetune", "small", 0.5),
     "Memoryless-Large": ModelSpec("scratch", "large", context=1),
+    RIVAL: ModelSpec("scratch", PSEUDO_LABELLED),
 }
 MAIN = ("HMG", "MoCapAct-Large", "MoCapAct-Small")
 PRETRAIN = ModelSpec("pretrain", "large")
@@ -166,7 +172,7 @@ class Study:
             raise ValueError(f"seeds: {seeds!r}, expected a list of training seeds >= 0, e.g. -y 'seeds: [0, 1]'")
         if name in MAIN and seeds is not None:
             return tuple(seeds)
-        if name == "MoCapAct-Large":
+        if name in ("MoCapAct-Large", RIVAL):
             return self.config.large_seeds or self.config.seeds
         if name.startswith("Context-") and self.config.context_seeds:
             return self.config.context_seeds

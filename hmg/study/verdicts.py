@@ -12,6 +12,7 @@ import pandas as pd
 from scipy import stats
 
 from hmg.evaluate import metrics
+from hmg.mocapact.layout import CONTROL_TIMESTEP
 from hmg.study import curves
 from hmg.study.evaluation import seed_groups
 from hmg.study.scaling import transitions
@@ -44,9 +45,13 @@ CLAIMS = {
     "dropped out in training",
     "partial_observability": "Ours: the reduced observation set (study.reduced_observations) costs nothing in closed "
     "loop (not significantly shorter), from scratch and for HMG",
+    "pseudo_labels_vs_pretraining": "Ours: on the same data (Small's actions, Large's observations), cloning on Large "
+    "labelled by an inverse-dynamics model trained on Small (IDM-Large) outlasts pretraining and fine-tuning (HMG)",
+    "pseudo_labels_vs_large": "Ours: IDM-Large controls about as long as MoCapAct-Large (not significantly shorter): "
+    "the pseudo-labels recover the true labels' value",
 }
 # Claims about data efficiency only mean something where more data helps from scratch on the same measure.
-GATED_ON_PREMISE = ("data_efficiency", "fractions_between")
+GATED_ON_PREMISE = ("data_efficiency", "fractions_between", "pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
 PROTOCOLS = {
     "paper": "the paper's protocol",
     "push": "stress: pushes",
@@ -57,6 +62,26 @@ PROTOCOLS = {
     "curves (with pretraining)": "closed-loop curves, pretraining steps added",
     "context gap": "the paper's protocol: the memoryless GPT's lead over context 32",
 }
+
+
+def closed_loop_protocols(study: Study) -> list[tuple]:
+    """The episode-length protocols that a comparison runs on: (protocol, split, record conditions, value of
+    an episode, unit): the paper's on validation and training behaviours, then the pushes and the long horizon
+    where the scale has them."""
+    cfg = study.config
+    pushes = [f"push{p:g}" for p in cfg.pushes]
+    return [
+        ("paper", "val", "val", metrics.seconds, "s"),
+        ("paper", "train", "train", metrics.seconds, "s"),
+        *([("push", "all", pushes, metrics.survived, "standing")] if cfg.pushes else []),
+        *([("noise", "val", "long", metrics.seconds, "s")] if cfg.long_seconds else []),
+    ]
+
+
+def continuation_error(study: Study):
+    """Per episode, the joint error to the reference over the continuation (study.continuation_seconds)."""
+    steps = round(study.config.continuation_seconds / CONTROL_TIMESTEP)
+    return lambda recs: metrics.continuation_error(recs, steps, {})[:, 0]
 
 
 class Claims:

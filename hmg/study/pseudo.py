@@ -1,0 +1,190 @@
+"""The rival answer to the paper's question: label Large's observations with an inverse-dynamics model (IDM)
+trained on Small's actions, then clone on the labelled Large (`IDM-Large`, MoCapAct-Large's recipe and budget).
+
+HMG and IDM-Large use the same data: Small's observations and actions, and Large's observations. The IDM never
+reads Large's actions: it trains on Small's training split and stops on Small's validation split, and the
+labelled set is written from Large's observations alone (hmg.mocapact.relabel). Large's true actions are read
+afterwards only to measure the labels' error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from hmg.evaluate import metrics
+from hmg.io import save_table
+from hmg.learn.idm import IDMConfig, Transitions, checkpoint_id, load_idm, train_idm, transition_error
+from hmg.mocapact.relabel import relabel_directory
+from hmg.study import verdicts
+from hmg.study.evaluation import interval, seed_groups
+from hmg.study.history import offline_errors
+from hmg.study.study import PSEUDO_LABELLED, RIVAL, Study
+
+IDM_RUN = "idm-small-s0"
+CLAIM_IDS = ("pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
+OFFLINE_MODELS = ("MoCapAct-Small", "HMG", "MoCapAct-Large", RIVAL)
+RESAMPLES = 2000
+
+
+def idm_config(study: Study) -> IDMConfig:
+    """The IDM of every scale (the network and recipe are fixed; hmg.learn.idm), with the scale's threads."""
+    return IDMConfig(threads=study.params.train_config("scratch").threads)
+
+
+def pseudo_labels(study: Study, progress: bool = True) -> dict:
+    """Train the IDM on Small, then write Large's training and validation observations with its actions as
+    the dataset `idm-labelled-large`; both are reused while the IDM and Large are unchanged. Returns the
+    IDM's record."""
+    paths, run = study.paths, study.paths.models / IDM_RUN
+    record = train_idm(idm_config(study), paths.dataset("small"), paths.cache, run, progress)
+    relabel_directory(
+        paths.dataset("large"),
+        paths.dataset(PSEUDO_LABELLED),
+        load_idm(run).label,
+        checkpoint_id(run),
+        {
+            "labels": "pseudo-labels: the inverse-dynamics model's actions from (o_t, o_t+1), not the expert's",
+            "idm": str(run),
+            "idm_trained_on": record["data"],
+            "idm_val_mse": record["best_val_mse"],
+        },
+        progress=progress,
+    )
+    return record
+
+
+def idm_table(study: Study, seeds=None) -> pd.DataFrame:
+    """`idm.*`: the IDM's action error on Small's validation split (where it stopped), on Large's validation
+    split and on the labels it wrote (Large's training split, against the expert's actions), beside the GPTs'
+    validation MSE at the last position on fixed windows of Large's validation split (mean over seeds)."""
+    paths, run = study.paths, study.paths.models / IDM_RUN
+    record = train_idm(idm_config(study), paths.dataset("small"), paths.cache, run, progress=False)
+    idm = load_idm(run)
+    large = paths.dataset("large")
+    rows = [
+        _row("IDM", "(o_t, o_t+1)", "Small", "Small, validation (its stopping set)", [record["best_val_mse"]]),
+        *(
+            _row("IDM", "(o_t, o_t+1)", "Small", where, [transition_error(idm, Transitions(large, paths.cache, split))])
+            for split, where in (("val", "Large, validation"), ("train", "Large, training: the labels it wrote"))
+        ),
+    ]
+    data = {"MoCapAct-Small": "Small", "HMG": "Small (+ Large's observations)", "MoCapAct-Large": "Large"}
+    data[RIVAL] = "Large's observations, the IDM's labels"
+    for name in OFFLINE_MODELS:
+        errors = [offline_errors(study, name, s)[0] for s in study.seeds_of(name, seeds)]
+        rows.append(_row(name, "its 32-step context", data[name], "Large, validation (last position)", errors))
+    table = pd.DataFrame(rows)
+    save_table(
+        table,
+        study.figures,
+        "idm",
+        f"The inverse-dynamics model, scale `{study.scale}`: an MLP ({record['parameters']} parameters; "
+        f"{idm.cfg.layers} hidden layers of {idm.cfg.hidden}, GELU) on the normalised observations either side of a "
+        f"transition, trained on Small's {record['train_transitions']} training transitions and stopped on its "
+        f"{record['val_transitions']} validation ones ({record['stopped']} at step {record['steps']}, best at "
+        f"{record['best_step']}). Action MSE to the expert's mean actions, as the GPTs' validation MSE (the GPTs: at "
+        "the last position of fixed validation windows, every seed's best checkpoint).",
+    )
+    return table
+
+
+def _row(model: str, inputs: str, trained: str, measured: str, errors: list[float]) -> dict:
+    return {
+        "model": model,
+        "inputs": inputs,
+        "action data": trained,
+        "measured on": measured,
+        "seeds": len(errors),
+        "action MSE": float(np.mean(errors)),
+        "min": float(np.min(errors)),
+        "max": float(np.max(errors)),
+    }
+
+
+def recovered_share(records: dict, rng_seed: int = 0) -> tuple[float, float, float] | None:
+    """How much of the true labels' gain over Small the pseudo-labels recover on the validation behaviours:
+    (IDM-Large − Small) / (Large − Small) of the mean episode, with a 95 % bootstrap interval (seeds, then
+    episodes, of all three); None without the three models or without a gain to recover."""
+    groups = [seed_groups(records, n, "val") for n in (RIVAL, "MoCapAct-Small", "MoCapAct-Large")]
+    if not all(groups):
+        return None
+    share = lambda rival, small, large: (rival - small) / (large - small)  # noqa: E731
+    means = [np.concatenate(g).mean() for g in groups]
+    if means[2] <= means[1]:
+        return None
+    rng = np.random.default_rng(rng_seed)
+    draws = []
+    for _ in range(RESAMPLES):
+        rival, small, large = (metrics.seed_resample(g, rng).mean() for g in groups)
+        if large > small:
+            draws.append(share(rival, small, large))
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(share(*means)), float(low), float(high)
+
+
+def pseudo_claims(claims, study: Study, records: dict) -> None:
+    """`pseudo_labels_vs_pretraining` (IDM-Large outlasts HMG: both on Small's actions) and
+    `pseudo_labels_vs_large` (IDM-Large as long as MoCapAct-Large) on every closed-loop protocol and the
+    continuation; each names its sides' convergence."""
+    for protocol, split, condition, value, unit in verdicts.closed_loop_protocols(study):
+        claims.compare("pseudo_labels_vs_pretraining", protocol, split, RIVAL, "HMG", condition, value, unit)
+        claims.compare(
+            "pseudo_labels_vs_large", protocol, split, RIVAL, "MoCapAct-Large", condition, value, unit, kind="as good"
+        )
+    error = verdicts.continuation_error(study)
+    for claim, other, kind in zip(CLAIM_IDS, ("HMG", "MoCapAct-Large"), ("better", "as good")):
+        claims.compare(claim, "continuation", "val", RIVAL, other, "val", error, "rad", a_better="lower", kind=kind)
+    share = recovered_share(records)
+    for row in claims.rows:
+        if row["claim"] in CLAIM_IDS:
+            other = "HMG" if row["claim"] == CLAIM_IDS[0] else "MoCapAct-Large"
+            row["evidence"] += "; " + "; ".join(verdicts.convergence(study, n) for n in (RIVAL, other))
+            if row["claim"] == CLAIM_IDS[1] and (row["protocol"], row["split"]) == ("paper", "val") and share:
+                row["evidence"] += f"; recovers {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of Large's lead"
+
+
+def report_section(study: Study, claims: pd.DataFrame, records: dict, tables: dict[str, str]) -> list[str]:
+    """ "Pseudo-labels or pretraining?": the IDM's table, the two claims and the reading in words."""
+    if not tables.get("idm") or not seed_groups(records, RIVAL, "val"):
+        return []
+    rows = claims[claims["claim"].isin(CLAIM_IDS)] if len(claims) else claims
+    lines = [
+        "## The rival: pseudo-labels from an inverse-dynamics model, or pretraining?",
+        "",
+        "Both use Small's actions and Large's observations. HMG pretrains on Large's observations and fine-tunes on "
+        f"Small; {RIVAL} labels Large's observations with an inverse-dynamics model (IDM) trained on Small and "
+        "trains the GPT from scratch on them, with MoCapAct-Large's recipe and budget. The IDM never reads Large's "
+        "actions; they are read afterwards only for the error of its labels.",
+        "",
+        tables["idm"],
+        "",
+        *_reading(study, records),
+    ]
+    if len(rows):
+        shown = rows[["claim", "protocol", "split", "evidence", "p", "verdict"]]
+        lines += [shown.to_markdown(index=False, floatfmt=".2g"), ""]
+    return lines
+
+
+def _reading(study: Study, records: dict) -> list[str]:
+    """Which use of Large's observations works better here, and by how much (validation behaviours)."""
+    means = {n: interval(seed_groups(records, n, "val")) for n in (RIVAL, "HMG", "MoCapAct-Large", "MoCapAct-Small")}
+    if not all(len(seed_groups(records, n, "val")) for n in means):
+        return []
+    (r, rl, rh), (h, hl, hh) = means[RIVAL], means["HMG"]
+    p = metrics.permutation_p(*(np.concatenate(seed_groups(records, n, "val")) for n in (RIVAL, "HMG")))
+    better = RIVAL if r > h else "HMG"
+    significant = "significantly (p < 0.05)" if p < 0.05 else f"but not significantly (p = {p:.2g})"
+    out = [
+        f"On the validation behaviours (the paper's protocol) {better} lasts longer, {significant}: {RIVAL} "
+        f"{r:.2f} s [{rl:.2f}, {rh:.2f}] against HMG {h:.2f} s [{hl:.2f}, {hh:.2f}], a difference of {r - h:+.2f} s; "
+        f"MoCapAct-Large {means['MoCapAct-Large'][0]:.2f} s and MoCapAct-Small {means['MoCapAct-Small'][0]:.2f} s."
+    ]
+    share = recovered_share(records)
+    if share:
+        out.append(
+            f"The pseudo-labels recover {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of the true labels' gain "
+            "over Small (IDM-Large − Small over Large − Small)."
+        )
+    return [" ".join(out), ""]
