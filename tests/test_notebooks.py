@@ -110,7 +110,8 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     assert (curves.groupby(["model", "seed"]).size() >= 4).all()
     sizes = pd.read_csv(figures / "models_scaling.csv")
     assert set(sizes.model) == {
-        "pretrain", "Scratch-0.5", "Scratch-1", "MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG"
+        "pretrain", "Scratch-0.5", "Scratch-1", "MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG",
+        "IDM-Large",
     }  # fmt: skip
     scaling = pd.read_csv(figures / "scaling.csv")
     assert list(scaling.columns[:1]) == ["regime"] and {
@@ -124,12 +125,18 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
         "low",
         "high",
     } <= set(scaling.columns)
-    assert set(scaling.protocol) == {"paper", "push", "noise"} and set(scaling.regime) == {"scratch", "finetune"}
+    assert set(scaling.protocol) == {"paper", "push", "noise"}
+    assert set(scaling.regime) == {"scratch", "finetune", "pseudo-labels"}
+    rival = scaling[scaling.regime == "pseudo-labels"]
+    assert set(rival.model) == {"IDM-Large"}  # placed at its action data, Small's
+    assert set(rival.transitions) == set(scaling[scaling.model == "MoCapAct-Small"].transitions)
     paper = scaling[(scaling.protocol == "paper") & (scaling.regime == "scratch")].sort_values("rollouts_per_snippet")
     assert list(paper.rollouts_per_snippet) == [0.5, 1, 2, 4] and paper.transitions.is_monotonic_increasing
     assert (scaling.low <= scaling.mean_length_s).all() and (scaling.mean_length_s <= scaling.high).all()
     worth = pd.read_csv(figures / "data_worth.csv")
-    assert {"fraction", "transitions", "multiplier", "low", "high", "reads"} <= set(worth.columns) and len(worth) == 3
+    assert {"fraction", "transitions", "multiplier", "low", "high", "reads"} <= set(worth.columns)
+    assert list(worth.model) == ["HMG-quarter", "HMG-half", "HMG", "IDM-Large"]
+    assert list(worth.fraction) == [0.25, 0.5, 1, 1]  # the rival's action data is all of Small
     assert set(worth.relation) <= {"=", "<", ">"} and (worth.multiplier > 0).all()
     inside = worth.relation == "="
     assert worth[~inside].low.isna().all() and (worth[inside].low <= worth[inside].high).all()  # a bound: no interval
@@ -164,6 +171,19 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     assert set(claims[claims.claim == "partial_observability"].split) == {
         "val (context 32)", "val (context 1)", "val (HMG)"
     }  # fmt: skip
+    # The rival: the IDM's errors beside the GPTs', IDM-Large on every protocol, its two claims.
+    idm = pd.read_csv(figures / "idm.csv")
+    assert list(idm.model) == ["IDM", "IDM", "IDM", "MoCapAct-Small", "HMG", "MoCapAct-Large", "IDM-Large"]
+    assert (idm["action MSE"] > 0).all() and (idm["min"] <= idm["max"]).all()
+    assert "## The rival: pseudo-labels" in report and "| IDM-Large " in report
+    rival_claims = claims[claims.claim.isin(["pseudo_labels_vs_pretraining", "pseudo_labels_vs_large"])]
+    assert set(zip(rival_claims.claim, rival_claims.protocol)) == {
+        (c, p) for c in ("pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
+        for p in ("paper", "push", "noise", "continuation")
+    }  # fmt: skip
+    for row in rival_claims.itertuples():
+        if row.protocol != "continuation" and premise[(row.protocol, row.split)] != "supported":
+            assert row.verdict == "untestable", row
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(
             str(NOTEBOOKS[0]),

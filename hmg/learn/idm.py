@@ -52,7 +52,10 @@ class IDMConfig:
     steps: int = 20_000
     """Optimiser steps at most (early stopping ends it sooner)."""
     val_interval: int = 200
-    """Steps between validations (every validation transition)."""
+    """Steps between validations."""
+    val_transitions: int = 65_536
+    """Validation transitions, a fixed random subset where the split holds more (the release's Small: about
+    half a million)."""
     patience: int = 5
     """Validations without a new best before training stops."""
     seed: int = 0
@@ -63,7 +66,8 @@ class IDMConfig:
     """Floor of the normalisation variance (a near-constant observation dimension is not blown up)."""
 
     def __post_init__(self):
-        for name in ("hidden", "layers", "batch_size", "steps", "val_interval", "patience", "threads"):
+        counts = ("hidden", "layers", "batch_size", "steps", "val_interval", "val_transitions", "patience", "threads")
+        for name in counts:
             if getattr(self, name) < 1:
                 raise ValueError(f"idm {name}: {getattr(self, name)}, expected >= 1")
         if self.lr <= 0 or self.weight_decay < 0 or self.obs_var_floor < 0:
@@ -127,14 +131,16 @@ class Transitions:
 
 
 @torch.no_grad()
-def transition_error(model: InverseDynamics, data: Transitions, chunk: int = 8192) -> float:
-    """Mean squared error to the recorded mean actions over every transition (the GPT's action MSE)."""
+def transition_error(model: InverseDynamics, data: Transitions, idx: np.ndarray | None = None) -> float:
+    """Mean squared error to the recorded mean actions (the GPT's action MSE) over the transitions `idx`
+    (None: every one)."""
     model.eval()
+    idx = np.arange(len(data)) if idx is None else idx
     total = 0.0
-    for start in range(0, len(data), chunk):
-        obs, next_obs, act = data.batch(np.arange(start, min(start + chunk, len(data))))
+    for start in range(0, len(idx), 8192):
+        obs, next_obs, act = data.batch(idx[start : start + 8192])
         total += float(F.mse_loss(model(obs, next_obs), act, reduction="sum")) / ACT_DIM
-    return total / max(len(data), 1)
+    return total / max(len(idx), 1)
 
 
 def train_idm(cfg: IDMConfig, data_dir: Path, cache_dir: Path, out: Path, progress: bool = True) -> dict:
@@ -151,6 +157,7 @@ def train_idm(cfg: IDMConfig, data_dir: Path, cache_dir: Path, out: Path, progre
     torch.use_deterministic_algorithms(True)
     started = time.time()
     train, val = (Transitions(data_dir, cache_dir, split, progress) for split in ("train", "val"))
+    val_idx = np.sort(np.random.default_rng([cfg.seed, 2**31]).permutation(len(val))[: cfg.val_transitions])
     torch.manual_seed(cfg.seed)
     model = InverseDynamics(cfg, *normalisation_stats(data_dir, cache_dir))
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -167,7 +174,7 @@ def train_idm(cfg: IDMConfig, data_dir: Path, cache_dir: Path, out: Path, progre
         bar.update()
         if step % cfg.val_interval and step != cfg.steps:
             continue
-        mse = transition_error(model, val)
+        mse = transition_error(model, val, val_idx)
         log.append({"step": step, "train_mse": loss.item(), "val_mse": mse})
         if mse < best:
             best, best_step = mse, step
@@ -184,7 +191,7 @@ def train_idm(cfg: IDMConfig, data_dir: Path, cache_dir: Path, out: Path, progre
         "config": asdict(cfg),
         "data": str(data_dir),
         "train_transitions": len(train),
-        "val_transitions": len(val),
+        "val_transitions": len(val_idx),
         "parameters": model.n_params(),
         "steps": step,
         "best_step": best_step,
@@ -209,5 +216,9 @@ def load_idm(run_dir: str | Path) -> InverseDynamics:
 
 
 def checkpoint_id(run_dir: str | Path) -> str:
-    """A short hash of an IDM's weights: what its labels depend on."""
-    return hashlib.sha256((Path(run_dir) / CHECKPOINT).read_bytes()).hexdigest()[:16]
+    """A short hash of an IDM's weights and normalisation, what its labels depend on (not its training settings)."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(load_idm(run_dir).state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.numpy().tobytes())
+    return h.hexdigest()[:16]

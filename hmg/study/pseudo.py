@@ -20,6 +20,7 @@ from hmg.study import verdicts
 from hmg.study.evaluation import interval, seed_groups
 from hmg.study.history import offline_errors
 from hmg.study.study import PSEUDO_LABELLED, RIVAL, Study
+from hmg.study.verdicts import PROTOCOLS
 
 IDM_RUN = "idm-small-s0"
 CLAIM_IDS = ("pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
@@ -159,7 +160,7 @@ def report_section(study: Study, claims: pd.DataFrame, records: dict, tables: di
         "",
         tables["idm"],
         "",
-        *_reading(study, records),
+        *_reading(study, records, claims),
     ]
     if len(rows):
         shown = rows[["claim", "protocol", "split", "evidence", "p", "verdict"]]
@@ -167,13 +168,16 @@ def report_section(study: Study, claims: pd.DataFrame, records: dict, tables: di
     return lines
 
 
-def _reading(study: Study, records: dict) -> list[str]:
-    """Which use of Large's observations works better here, and by how much (validation behaviours)."""
-    means = {n: interval(seed_groups(records, n, "val")) for n in (RIVAL, "HMG", "MoCapAct-Large", "MoCapAct-Small")}
-    if not all(len(seed_groups(records, n, "val")) for n in means):
+def _reading(study: Study, records: dict, claims: pd.DataFrame) -> list[str]:
+    """Which use of Large's observations works better here, and by how much: the validation behaviours, then
+    the other protocols (where the premise does not hold, as the claims' rows say)."""
+    names = (RIVAL, "HMG", "MoCapAct-Large", "MoCapAct-Small")
+    groups = {n: seed_groups(records, n, "val") for n in names}
+    if not all(groups.values()):
         return []
+    means = {n: interval(g) for n, g in groups.items()}
     (r, rl, rh), (h, hl, hh) = means[RIVAL], means["HMG"]
-    p = metrics.permutation_p(*(np.concatenate(seed_groups(records, n, "val")) for n in (RIVAL, "HMG")))
+    p = metrics.permutation_p(np.concatenate(groups[RIVAL]), np.concatenate(groups["HMG"]))
     better = RIVAL if r > h else "HMG"
     significant = "significantly (p < 0.05)" if p < 0.05 else f"but not significantly (p = {p:.2g})"
     out = [
@@ -184,7 +188,18 @@ def _reading(study: Study, records: dict) -> list[str]:
     share = recovered_share(records)
     if share:
         out.append(
-            f"The pseudo-labels recover {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of the true labels' gain "
-            "over Small (IDM-Large − Small over Large − Small)."
+            f"The pseudo-labels recover {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of Large's lead on Small "
+            f"({RIVAL} − Small over Large − Small; the interval is as wide as Large's lead is uncertain)."
         )
+    if len(claims):
+        rival_rows = claims[claims["claim"] == CLAIM_IDS[0]]
+        others = rival_rows[(rival_rows["protocol"] != "paper") | (rival_rows["split"] != "val")]
+    else:
+        others = claims
+    if len(others):
+        listed = "; ".join(
+            f"{PROTOCOLS[row.protocol]} ({row.split}) {row.a:.3g} against {row.b:.3g} (p = {row.p:.2g})"
+            for row in others.itertuples()
+        )
+        out.append(f"{RIVAL} against HMG elsewhere (verdicts below): {listed}.")
     return [" ".join(out), ""]

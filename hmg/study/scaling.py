@@ -39,10 +39,14 @@ def scaling_names(study: Study) -> list[str]:
     return [n for regime in REGIMES for n in study.scaling_names(regime)] + [RIVAL]
 
 
+def action_data(study: Study, name: str) -> ModelSpec:
+    """The set with the expert's actions that a model learnt from: its training set, and for the rival Small,
+    on which its inverse-dynamics model was trained."""
+    return study.models["MoCapAct-Small" if name == RIVAL else name]
+
+
 def action_transitions(study: Study, name: str) -> int:
-    """Transitions with the expert's actions that a model learnt from: its training set's, and for the rival
-    Small's, on which its inverse-dynamics model was trained."""
-    return transitions(study, study.models["MoCapAct-Small" if name == RIVAL else name])
+    return transitions(study, action_data(study, name))
 
 
 def regime_of(study: Study, name: str) -> str:
@@ -181,7 +185,7 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
         rows.append(
             {
                 "model": name,
-                "fraction": study.rollouts_of(study.models[name]) / small,
+                "fraction": study.rollouts_of(action_data(study, name)) / small,
                 "transitions": n_ft,
                 "relation": relation,
                 "multiplier": multiplier,

@@ -50,8 +50,10 @@ CLAIMS = {
     "pseudo_labels_vs_large": "Ours: IDM-Large controls about as long as MoCapAct-Large (not significantly shorter): "
     "the pseudo-labels recover the true labels' value",
 }
-# Claims about data efficiency only mean something where more data helps from scratch on the same measure.
+# Claims about data efficiency only mean something where more data helps from scratch on the same measure (the
+# episode-length protocols, where the premise is measured; the continuation has no premise).
 GATED_ON_PREMISE = ("data_efficiency", "fractions_between", "pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
+EPISODE_PROTOCOLS = ("paper", "push", "noise")
 PROTOCOLS = {
     "paper": "the paper's protocol",
     "push": "stress: pushes",
@@ -155,11 +157,12 @@ class Claims:
         )
 
     def gate(self) -> None:
-        """A data-efficiency verdict is untestable where the premise does not hold on its protocol and split."""
+        """A data-efficiency verdict is untestable where the premise does not hold on its protocol and split (an
+        episode-length protocol)."""
         premise = {(r["protocol"], r["split"]): r["verdict"] for r in self.rows if r["claim"] == "premise"}
         for r in self.rows:
             held = premise.get((r["protocol"], r["split"]))
-            if r["claim"] in GATED_ON_PREMISE and held != "supported":
+            if r["claim"] in GATED_ON_PREMISE and r["protocol"] in EPISODE_PROTOCOLS and held != "supported":
                 r["evidence"] += (
                     f"; untestable: the premise is {held or 'not measured'} here ({r['verdict']} otherwise)"
                 )
