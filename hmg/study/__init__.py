@@ -1,7 +1,7 @@
 """The study: the steps the notebooks call, one module per step (`data`, `training`, `evaluation`, `gains`,
-`history`, `pseudo`, `qualitative`, the closed-loop `curves`, over the `study` they all take), REPORT.md
-(`report`, with its `verdicts`), the recipe sweep (`calibrate`), a rerun's check against the committed figures
-(`verify`, with the data's `fingerprint`) and the figures (`plots`).
+`history`, `pseudo` over its `labels`, `qualitative`, the closed-loop `curves`, over the `study` they all
+take), REPORT.md (`report`, with its `verdicts`), the recipe sweep (`calibrate`), a rerun's check against the
+committed figures (`verify`, with the data's `fingerprint`) and the figures (`plots`).
 
     from hmg import study
     s = study.open_study("default")
@@ -23,8 +23,9 @@ from hmg.study.evaluation import (
 )
 from hmg.study.gains import feedback_gains
 from hmg.study.history import context_table, copycat_table, evaluate_history, history_names
+from hmg.study.labels import pseudo_labels
 from hmg.study.parameters import check_parameters
-from hmg.study.pseudo import idm_table, pseudo_labels
+from hmg.study.pseudo import idm_table
 from hmg.study.qualitative import qualitative_figure, qualitative_groups
 from hmg.study.report import write_report
 from hmg.study.scaling import data_worth, scaling_names, scaling_table

@@ -14,45 +14,17 @@ import pandas as pd
 
 from hmg.evaluate import metrics
 from hmg.io import save_table
-from hmg.learn.idm import IDMConfig, Transitions, checkpoint_id, load_idm, train_idm, transition_error
-from hmg.mocapact.relabel import relabel_directory
+from hmg.learn.idm import Transitions, load_idm, train_idm, transition_error
 from hmg.study import verdicts
 from hmg.study.evaluation import interval, seed_groups
 from hmg.study.history import offline_errors
-from hmg.study.study import PSEUDO_LABELLED, RIVAL, Study
+from hmg.study.labels import IDM_RUN, idm_config
+from hmg.study.study import RIVAL, Study
 from hmg.study.verdicts import PROTOCOLS
 
-IDM_RUN = "idm-small-s0"
 CLAIM_IDS = ("pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
 OFFLINE_MODELS = ("MoCapAct-Small", "HMG", "MoCapAct-Large", RIVAL)
 RESAMPLES = 2000
-
-
-def idm_config(study: Study) -> IDMConfig:
-    """The IDM of every scale (the network and recipe are fixed; hmg.learn.idm), with the scale's threads."""
-    return IDMConfig(threads=study.params.train_config("scratch").threads)
-
-
-def pseudo_labels(study: Study, progress: bool = True) -> dict:
-    """Train the IDM on Small, then write Large's training and validation observations with its actions as
-    the dataset `idm-labelled-large`; both are reused while the IDM and Large are unchanged. Returns the
-    IDM's record."""
-    paths, run = study.paths, study.paths.models / IDM_RUN
-    record = train_idm(idm_config(study), paths.dataset("small"), paths.cache, run, progress)
-    relabel_directory(
-        paths.dataset("large"),
-        paths.dataset(PSEUDO_LABELLED),
-        load_idm(run).label,
-        checkpoint_id(run),
-        {
-            "labels": "pseudo-labels: the inverse-dynamics model's actions from (o_t, o_t+1), not the expert's",
-            "idm": str(run),
-            "idm_trained_on": record["data"],
-            "idm_val_mse": record["best_val_mse"],
-        },
-        progress=progress,
-    )
-    return record
 
 
 def idm_table(study: Study, seeds=None) -> pd.DataFrame:

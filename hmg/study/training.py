@@ -18,7 +18,8 @@ from hmg.learn.train import train
 from hmg.processes import die_with_parent
 from hmg.study import plots
 from hmg.study.fingerprint import training_fingerprint
-from hmg.study.study import PRETRAIN, ModelSpec, Study
+from hmg.study.labels import pseudo_labels
+from hmg.study.study import PRETRAIN, PSEUDO_LABELLED, ModelSpec, Study
 from hmg.study.watch import watch_training
 
 
@@ -37,11 +38,14 @@ def train_pretraining(study: Study, seeds=None, progress: bool = True) -> list[d
 
 def train_models(study: Study, names, seeds=None, progress: bool = True) -> list[dict]:
     """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (first the
-    pretraining runs that the fine-tuned models start from). Finished runs are only read."""
+    pretraining runs that the fine-tuned models start from, and the labelled set that the rival trains on).
+    Finished runs are only read."""
     jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
     pretraining = study.pretraining_runs(names, seeds)
     if pretraining:
         _train_runs(study, pretraining, progress, "pretraining runs")
+    if any(study.models[n].data == PSEUDO_LABELLED for n in names):
+        pseudo_labels(study, progress)
     results = _train_runs(study, [(study.models[n], s) for n, s in jobs], progress, "training runs")
     return [{"model": n, "seed": s, **r} for (n, s), r in zip(jobs, results)]
 
