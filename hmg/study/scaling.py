@@ -112,16 +112,16 @@ def scaling_figure(study: Study, table: pd.DataFrame):
     shown = list(dict.fromkeys(table["protocol"]))
     fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.6), squeeze=False)
     for ax, protocol in zip(axes[0], shown):
-        for regime, style, label in (
-            ("scratch", "o-", "from scratch"),
-            ("finetune", "s--", "pretrained, fine-tuned"),
-            (PSEUDO_REGIME, "^", "pseudo-labels (IDM on Small; Large's observations)"),
+        for regime, style, label, dodge in (
+            ("scratch", "o-", "from scratch", 1.0),
+            ("finetune", "s--", "pretrained, fine-tuned", 1.0),
+            (PSEUDO_REGIME, "^", "pseudo-labels (IDM on Small; Large's observations), drawn right of Small", 1.12),
         ):
             rows = table[(table.protocol == protocol) & (table.regime == regime)].sort_values("transitions")
             if rows.empty:
                 continue
             ax.errorbar(
-                rows.transitions,
+                rows.transitions * dodge,
                 rows.mean_length_s,
                 yerr=[rows.mean_length_s - rows.low, rows.high - rows.mean_length_s],
                 fmt=style,
@@ -129,9 +129,8 @@ def scaling_figure(study: Study, table: pd.DataFrame):
                 label=label,
             )
             for r in rows.itertuples():
-                ax.annotate(
-                    r.model, (r.transitions, r.mean_length_s), fontsize=6, xytext=(3, 3), textcoords="offset points"
-                )
+                at = (r.transitions * dodge, r.mean_length_s)
+                ax.annotate(r.model, at, fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set(xscale="log", xlabel="training transitions with the expert's actions", title=titles[protocol])
         ax.xaxis.set_minor_formatter(NullFormatter())  # label the decades only
         ax.grid(alpha=0.3, which="both")
