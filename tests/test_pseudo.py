@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hmg.__main__ import main
-from hmg.learn.idm import IDMConfig, Transitions, checkpoint_id, load_idm, train_idm, transition_error
+from hmg.learn.idm import IDMConfig, Transitions, load_idm, train_idm, transition_error
 from hmg.mocapact import h5
 from hmg.mocapact.dataset import clip_files, describe, read_split
 from hmg.mocapact.relabel import LABELS_FILE, relabel_directory
@@ -24,9 +24,9 @@ def idm(tiny_runs, tmp_path_factory):
     return paths, out, train_idm(IDM, paths.dataset("small"), paths.cache, out, progress=False)
 
 
-def label(paths, idm_dir, source, out):
-    labeller = load_idm(idm_dir).label
-    return relabel_directory(source, out, labeller, checkpoint_id(idm_dir), {"test": True}, progress=False)
+def label(idm_dir, source, out):
+    idm = load_idm(idm_dir)
+    return relabel_directory(source, out, idm.label, idm.weights_id(), {"test": True}, progress=False)
 
 
 def actions_of(data_dir):
@@ -74,7 +74,7 @@ def test_the_idm_learns_from_small_alone_and_stops_on_its_validation_split(idm):
 def test_the_labelled_set_goes_through_inspect_and_training_and_never_reads_larges_actions(idm, tmp_path, capsys):
     paths, idm_dir, _ = idm
     large = paths.dataset("large")
-    labelled = label(paths, idm_dir, large, tmp_path / "idm-labelled-large")
+    labelled = label(idm_dir, large, tmp_path / "idm-labelled-large")
     assert json.loads((labelled / LABELS_FILE).read_text())["test"] is True
     for split in ("train", "val"):
         assert read_split(labelled, split) == read_split(large, split)
@@ -89,7 +89,7 @@ def test_the_labelled_set_goes_through_inspect_and_training_and_never_reads_larg
     shutil.copytree(large, scrambled)
     scramble_actions(scrambled)
     assert actions_of(scrambled).keys() == theirs.keys()
-    relabelled = actions_of(label(paths, idm_dir, scrambled, tmp_path / "from-scrambled"))
+    relabelled = actions_of(label(idm_dir, scrambled, tmp_path / "from-scrambled"))
     assert all(np.array_equal(relabelled[k][0], ours[k][0]) for k in ours)
     # `inspect` takes it as any set, with Large's counts
     assert main(["inspect", str(labelled), "--json"]) == 0
@@ -106,9 +106,9 @@ def test_the_labelled_set_goes_through_inspect_and_training_and_never_reads_larg
 
 def test_a_labelled_set_is_rebuilt_only_when_its_labeller_or_source_changes(idm, tmp_path):
     paths, idm_dir, _ = idm
-    out = label(paths, idm_dir, paths.dataset("large"), tmp_path / "labelled")
+    out = label(idm_dir, paths.dataset("large"), tmp_path / "labelled")
     stamp = (out / LABELS_FILE).stat().st_mtime_ns
-    label(paths, idm_dir, paths.dataset("large"), out)
+    label(idm_dir, paths.dataset("large"), out)
     assert (out / LABELS_FILE).stat().st_mtime_ns == stamp
     zeros = lambda obs: np.zeros((len(obs) - 1, 56))  # noqa: E731
     relabel_directory(paths.dataset("large"), out, zeros, "zeros", {}, progress=False)

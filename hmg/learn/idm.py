@@ -101,6 +101,14 @@ class InverseDynamics(nn.Module):
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    def weights_id(self) -> str:
+        """A short hash of the weights and normalisation, what the labels depend on (not the training settings)."""
+        h = hashlib.sha256()
+        for name, tensor in sorted(self.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.numpy().tobytes())
+        return h.hexdigest()[:16]
+
 
 class Transitions:
     """Every transition (o_t, o_t+1, mean action a_t) of a split's episodes, through the window cache."""
@@ -109,8 +117,8 @@ class Transitions:
         cache = build_cache(data_dir, cache_dir, read_split(data_dir, split), progress=progress)
         index = np.load(cache / "index.npz")
         lengths = index["episode_length"].astype(np.int64)
-        steps = np.concatenate([np.arange(T) for T in lengths]) if len(lengths) else np.zeros(0, np.int64)
         episode = np.repeat(np.arange(len(lengths)), lengths)
+        steps = np.arange(len(episode)) - np.repeat(np.cumsum(lengths) - lengths, lengths)  # t within its episode
         self.obs_rows = index["episode_obs_offset"][episode].astype(np.int64) + steps
         self.act_rows = index["episode_act_offset"][episode].astype(np.int64) + steps
         self.obs = np.load(cache / "obs.npy", mmap_mode="r")
@@ -213,12 +221,3 @@ def load_idm(run_dir: str | Path) -> InverseDynamics:
     model = InverseDynamics(IDMConfig(**ckpt["config"]), state["obs_mean"].numpy(), np.zeros(OBS_DIM))
     model.load_state_dict(state)
     return model.eval()
-
-
-def checkpoint_id(run_dir: str | Path) -> str:
-    """A short hash of an IDM's weights and normalisation, what its labels depend on (not its training settings)."""
-    h = hashlib.sha256()
-    for name, tensor in sorted(load_idm(run_dir).state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.numpy().tobytes())
-    return h.hexdigest()[:16]

@@ -4,7 +4,7 @@ Small, then Large's observations written with its actions. Training a model on t
 
 from __future__ import annotations
 
-from hmg.learn.idm import IDMConfig, checkpoint_id, load_idm, train_idm
+from hmg.learn.idm import IDMConfig, load_idm, train_idm
 from hmg.mocapact.relabel import relabel_directory
 from hmg.study.study import PSEUDO_LABELLED, Study
 
@@ -22,11 +22,12 @@ def pseudo_labels(study: Study, progress: bool = True) -> dict:
     IDM's record."""
     paths, run = study.paths, study.paths.models / IDM_RUN
     record = train_idm(idm_config(study), paths.dataset("small"), paths.cache, run, progress)
+    idm = load_idm(run)
     relabel_directory(
         paths.dataset("large"),
         paths.dataset(PSEUDO_LABELLED),
-        load_idm(run).label,
-        checkpoint_id(run),
+        idm.label,
+        idm.weights_id(),
         {
             "labels": "pseudo-labels: the inverse-dynamics model's actions from (o_t, o_t+1), not the expert's",
             "idm": str(run),

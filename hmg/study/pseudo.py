@@ -142,20 +142,22 @@ def report_section(study: Study, claims: pd.DataFrame, records: dict, tables: di
 
 def _reading(study: Study, records: dict, claims: pd.DataFrame) -> list[str]:
     """Which use of Large's observations works better here, and by how much: the validation behaviours, then
-    the other protocols (where the premise does not hold, as the claims' rows say)."""
-    names = (RIVAL, "HMG", "MoCapAct-Large", "MoCapAct-Small")
-    groups = {n: seed_groups(records, n, "val") for n in names}
-    if not all(groups.values()):
+    the other protocols (where the premise does not hold, as the claims' rows say). Means and p-values are
+    the claims' rows'."""
+    rows = claims[claims["claim"] == CLAIM_IDS[0]] if len(claims) else claims
+    on_val = (rows["protocol"] == "paper") & (rows["split"] == "val") if len(rows) else []
+    if not any(on_val):
         return []
-    means = {n: interval(g) for n, g in groups.items()}
-    (r, rl, rh), (h, hl, hh) = means[RIVAL], means["HMG"]
-    p = metrics.permutation_p(np.concatenate(groups[RIVAL]), np.concatenate(groups["HMG"]))
+    val, others = rows[on_val].iloc[0], rows[~on_val]
+    (_, rl, rh), (_, hl, hh) = (interval(seed_groups(records, n, "val")) for n in (RIVAL, "HMG"))
+    large, small = (np.concatenate(seed_groups(records, n, "val")).mean() for n in ("MoCapAct-Large", "MoCapAct-Small"))
+    r, h, p = val["a"], val["b"], val["p"]
     better = RIVAL if r > h else "HMG"
     significant = "significantly (p < 0.05)" if p < 0.05 else f"but not significantly (p = {p:.2g})"
     out = [
         f"On the validation behaviours (the paper's protocol) {better} lasts longer, {significant}: {RIVAL} "
         f"{r:.2f} s [{rl:.2f}, {rh:.2f}] against HMG {h:.2f} s [{hl:.2f}, {hh:.2f}], a difference of {r - h:+.2f} s; "
-        f"MoCapAct-Large {means['MoCapAct-Large'][0]:.2f} s and MoCapAct-Small {means['MoCapAct-Small'][0]:.2f} s."
+        f"MoCapAct-Large {large:.2f} s and MoCapAct-Small {small:.2f} s."
     ]
     share = recovered_share(records)
     if share:
@@ -163,11 +165,6 @@ def _reading(study: Study, records: dict, claims: pd.DataFrame) -> list[str]:
             f"The pseudo-labels recover {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of Large's lead on Small "
             f"({RIVAL} − Small over Large − Small; the interval is as wide as Large's lead is uncertain)."
         )
-    if len(claims):
-        rival_rows = claims[claims["claim"] == CLAIM_IDS[0]]
-        others = rival_rows[(rival_rows["protocol"] != "paper") | (rival_rows["split"] != "val")]
-    else:
-        others = claims
     if len(others):
         listed = "; ".join(
             f"{PROTOCOLS[row.protocol]} ({row.split}) {row.a:.3g} against {row.b:.3g} (p = {row.p:.2g})"
