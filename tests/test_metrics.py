@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from hmg.evaluate import inference
 from hmg.evaluate import metrics as M
 from hmg.learn.model import GPT, preset
 
@@ -66,10 +67,11 @@ def test_durability_counts_both_directions():
 def test_intervals():
     rng = np.random.default_rng(0)
     x = rng.normal(10.0, 1.0, 400)
-    lo, hi = M.bootstrap_ci(x, seed=1)
+    lo, hi = inference.bootstrap_ci(x, seed=1)
     assert lo < x.mean() < hi and hi - lo == pytest.approx(2 * 1.96 / 20, rel=0.2)
-    assert M.bootstrap_ci(x, seed=1) == (lo, hi)
-    mean, half = M.mean_and_interval_over_seeds([1.0, 2.0, 3.0])
+    assert inference.bootstrap_ci(x, seed=1) == (lo, hi)
+    assert inference.bootstrap_ci([3.0]) == (3.0, 3.0) and inference.bootstrap_ci([15.0] * 5) == (15.0, 15.0)
+    mean, half = inference.mean_and_interval_over_seeds([1.0, 2.0, 3.0])
     assert mean == 2.0 and half == pytest.approx(4.303 * 1.0 / np.sqrt(3), rel=1e-3)
 
 
@@ -103,15 +105,12 @@ def test_continuation_error_per_body_part():
         M.joint_groups(["headrx", "mystery"])
 
 
-def test_permutation_test_and_seed_bootstrap():
+def test_seed_bootstrap_and_survival():
     rng = np.random.default_rng(0)
-    assert M.permutation_p(np.ones(50), np.zeros(50)) < 1e-3
-    assert M.permutation_p(rng.normal(size=60), rng.normal(size=60)) > 0.05
-    assert M.permutation_p([1, 1], [1, 1]) == 1.0
     # Two seeds far apart: the two-level interval is wider than the one over pooled episodes.
     seeds = [rng.normal(0.0, 0.1, 100), rng.normal(1.0, 0.1, 100)]
-    lo, hi = M.seed_bootstrap_ci(seeds)
-    plo, phi = M.bootstrap_ci(np.concatenate(seeds))
+    lo, hi = inference.seed_bootstrap_ci(seeds)
+    plo, phi = inference.bootstrap_ci(np.concatenate(seeds))
     assert lo < plo and hi > phi and lo <= 0.5 <= hi
     curve_t, alive = M.survival_curve([{"length": 3, "fell": True}, {"length": 5, "fell": False}], 5)
     np.testing.assert_allclose(alive, [1, 1, 1, 0.5, 0.5, 0.5])

@@ -10,6 +10,8 @@ import papermill
 import pytest
 import yaml
 
+from hmg.study.claims import COLUMNS, VERDICT_WORDS
+
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 DECLARED = {"scale", "runs", "seeds", "progress"}
@@ -141,15 +143,26 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     inside = worth.relation == "="
     assert worth[~inside].low.isna().all() and (worth[inside].low <= worth[inside].high).all()  # a bound: no interval
     claims = pd.read_csv(figures / "claims.csv")
-    assert list(claims.columns) == ["claim", "protocol", "split", "a", "b", "p", "verdict"]
+    assert tuple(claims.columns) == COLUMNS  # the test's unit, the runs per side, the margin, the detectable size
+    assert claims.test.notna().all()  # every row names its test's unit; every comparison's is the training run
+    assert claims[claims.claim != "div_vs_real"].test.str.startswith("runs").all()
     assert {"premise", "data_efficiency", "as_long_as_large", "context_matters"} <= set(claims.claim)
     assert set(claims.protocol) <= {
         "paper", "push", "noise", "continuation", "scores", "curves (fine-tuning)", "curves (with pretraining)",
         "context gap",
     }  # fmt: skip
     assert {"quicker", "more_data_helps_scratch", "small_fails_beyond_5s"} <= set(claims.claim)
-    assert set(claims.verdict) <= {"supported", "contradicted", "not supported", "untestable"}
+    assert set(claims.verdict) <= set(VERDICT_WORDS)
+    long_as = claims[claims.claim == "as_long_as_large"]
+    assert (long_as.margin > 0).all() and long_as.test.str.contains("non-inferiority").all()
+    assert set(long_as.verdict) <= {"supported", "not shown", "contradicted", "untestable"}
+    few = claims[claims.reason.fillna("").str.startswith("too few runs")]
+    assert len(few) and (few.verdict == "untestable").all()  # smoke's 1-2 runs per model cannot reach p < 0.05
     premise = claims[claims.claim == "premise"].set_index(["protocol", "split"]).verdict
+    shares = claims[claims.claim == "recovered_share"]
+    assert set(shares.split) == {f"val ({n})" for n in ("HMG", "HMG-half", "HMG-quarter", "IDM-Large")}
+    assert shares.reason.str.contains(f"the premise is {premise[('paper', 'val')]} here").all()  # gated on paper, val
+    assert (figures / "recovered_share.png").exists() and "## How much of the data's gain" in report
     for row in claims[claims.claim == "data_efficiency"].itertuples():
         if premise[(row.protocol, row.split)] != "supported":
             assert row.verdict == "untestable", row

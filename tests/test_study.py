@@ -10,8 +10,8 @@ from hmg.__main__ import main
 from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.paths import RunPaths
 from hmg.study import ModelSpec, Study
+from hmg.study.claims import Claims
 from hmg.study.scaling import crossing, protocols
-from hmg.study.verdicts import Claims
 
 
 def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):

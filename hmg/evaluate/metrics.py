@@ -1,5 +1,5 @@
 """The paper's motion-prediction metrics and the study's uncertainty: FID, ADE, FDE, DIV, durability,
-bootstrap intervals.
+bootstrap intervals (hmg.evaluate.inference).
 
 Conventions (stated in every table that uses them):
 * FID: squared Fréchet distance (pytorch-fid's convention) between Gaussians fitted to features of
@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 import scipy.linalg
 import torch
-from scipy.stats import t as student_t
 
+from hmg.evaluate.inference import bootstrap_ci
 from hmg.mocapact.layout import CONTEXT, CONTROL_TIMESTEP
 
 
@@ -188,64 +188,6 @@ def durability(a: list[dict], b: list[dict], margin_s: float = 6.0) -> dict:
         "b_longer": int(len(b_wins)),
         "b_longer_mean_s": float(b_wins.mean()) if len(b_wins) else float("nan"),
     }
-
-
-# -- uncertainty ------------------------------------------------------------------------------------------
-def bootstrap_ci(values, statistic=np.mean, n_resamples: int = 2000, level: float = 0.95, seed: int = 0):
-    """Percentile bootstrap interval over the given values (e.g. episodes)."""
-    values = np.asarray(values, dtype=np.float64)
-    values = values[np.isfinite(values)]
-    if len(values) == 0:
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    stats = np.array([statistic(values[rng.integers(0, len(values), len(values))]) for _ in range(n_resamples)])
-    alpha = (1 - level) / 2
-    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
-
-
-def seed_bootstrap_ci(per_seed, statistic=np.mean, n_resamples: int = 2000, level: float = 0.95, seed: int = 0):
-    """Two-level bootstrap: resample training seeds, then episodes within each, so that the interval
-    carries the spread between training runs as well as between episodes."""
-    groups = [np.asarray(g, dtype=np.float64)[np.isfinite(g)] for g in per_seed]
-    groups = [g for g in groups if len(g)]
-    if not groups:
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    stats = [statistic(seed_resample(groups, rng)) for _ in range(n_resamples)]
-    alpha = (1 - level) / 2
-    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
-
-
-def seed_resample(groups: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
-    """One two-level resample: training seeds with replacement, then values within each picked seed."""
-    picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
-    return np.concatenate([g[rng.integers(0, len(g), len(g))] for g in picked])
-
-
-def permutation_p(a, b, n: int = 10_000, seed: int = 0) -> float:
-    """Two-sided permutation test of a difference in means over episodes (for 0/1 outcomes this is
-    Fisher's exact test up to Monte-Carlo error)."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
-    observed = abs(a.mean() - b.mean())
-    if observed == 0:
-        return 1.0
-    both, rng = np.concatenate([a, b]), np.random.default_rng(seed)
-    hits = 0
-    for _ in range(n // 1000):  # vectorised in blocks of 1000 permutations
-        perm = np.argsort(rng.random((1000, len(both))), axis=1)
-        hits += int(
-            np.sum(np.abs(both[perm[:, : len(a)]].mean(1) - both[perm[:, len(a) :]].mean(1)) >= observed - 1e-12)
-        )
-    return (hits + 1) / (n // 1000 * 1000 + 1)
-
-
-def mean_and_interval_over_seeds(per_seed, level: float = 0.95) -> tuple[float, float]:
-    """Mean over seeds and the half-width of its t interval (nan for a single seed)."""
-    x = np.asarray(per_seed, dtype=np.float64)
-    if len(x) < 2:
-        return float(x.mean()), float("nan")
-    return float(x.mean()), float(student_t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
 
 
 def seconds(records: list[dict]) -> np.ndarray:

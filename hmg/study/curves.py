@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from hmg.evaluate import metrics
+from hmg.evaluate import inference, metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
@@ -84,7 +84,7 @@ def curves_table(study: Study, lengths: dict) -> pd.DataFrame:
             runs[run] = (_val_mse(run), json.loads((run / "config.json").read_text()))
         val_mse, config = runs[run]
         batch = config["train"]["batch_size"]
-        low, high = metrics.bootstrap_ci(values)
+        low, high = inference.bootstrap_ci(values)
         rows.append(
             {
                 "model": name,
@@ -146,7 +146,7 @@ def quicker(lengths: dict, pretraining_steps: int, seed: int = 0) -> dict | None
     later = dict(wins)
     for _ in range(RESAMPLES):
         resampled = [
-            np.array([metrics.seed_resample(curve[s], rng).mean() for s in steps])
+            np.array([inference.seed_resample(curve[s], rng).mean() for s in steps])
             for curve, steps in ((small, small_steps), (hmg, hmg_steps))
         ]
         _, s_at, h_at = race(*resampled)
@@ -185,7 +185,7 @@ def curves_figure(study: Study, lengths: dict):
             steps, curve = grid(lengths, name)
             if not steps:
                 continue
-            stats = [(np.concatenate(curve[s]).mean(), *metrics.seed_bootstrap_ci(curve[s])) for s in steps]
+            stats = [(np.concatenate(curve[s]).mean(), *inference.seed_bootstrap_ci(curve[s])) for s in steps]
             x = np.array(steps) + (shift if with_pretraining and name == "HMG" else 0)
             m, lo, hi = (np.array(v) for v in zip(*stats))
             ax.plot(x, m, style, label=f"{name} ({len(curve[steps[0]])} seeds)")

@@ -12,7 +12,7 @@ import pandas as pd
 from hmg.config import (
     RolloutConfig,
 )
-from hmg.evaluate import metrics
+from hmg.evaluate import inference, metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import save_figure, save_table
@@ -159,7 +159,7 @@ def seed_groups(records: dict, name: str, conditions, value=metrics.seconds) -> 
 def interval(groups) -> tuple[float, float, float]:
     """(mean over all values, 95 % interval resampling seeds then values) of per-seed value arrays."""
     values = np.concatenate(groups) if groups else np.array([])
-    return (float(np.nanmean(values)) if len(values) else np.nan, *metrics.seed_bootstrap_ci(groups))
+    return (float(np.nanmean(values)) if len(values) else np.nan, *inference.seed_bootstrap_ci(groups))
 
 
 def dataset_size_figure(study: Study, records: dict):

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from hmg.evaluate import metrics
+from hmg.evaluate import inference
 from hmg.io import save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.mocapact.cache import WindowDataset, build_cache
@@ -52,7 +52,7 @@ def feedback_gains(study: Study, names, seeds=None) -> pd.DataFrame:
         values = np.concatenate(per_window)
         row = {"model": name, "seeds": len(per_window), "windows": len(values)}
         for j, part in enumerate(["all", *groups]):
-            lo, hi = metrics.bootstrap_ci(values[:, j])
+            lo, hi = inference.bootstrap_ci(values[:, j])
             row[f"gain ({part})"], row[f"{part} 95% CI"] = float(values[:, j].mean()), f"[{lo:.3g}, {hi:.3g}]"
         rows.append(row)
     table = pd.DataFrame(rows)

@@ -22,7 +22,7 @@ import pandas as pd
 import torch
 
 from hmg.config import LOCOMOTION_FAMILIES
-from hmg.evaluate import metrics
+from hmg.evaluate import inference, metrics
 from hmg.io import save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.mocapact import observations as obs_sets
@@ -34,7 +34,6 @@ from hmg.study.study import Study
 
 LARGE, MEMORYLESS = "MoCapAct-Large", "Memoryless-Large"
 DECODER_WINDOWS = 20_000  # training windows that fit the activation-only predictors
-RESAMPLES = 2000
 
 
 def history_names(study: Study) -> list[str]:
@@ -172,7 +171,7 @@ def copycat_table(study: Study, seeds=None) -> pd.DataFrame:
         mse = [offline_errors(study, name, s)[0] for s in study.seeds_of(name, seeds)]
         row = {"model": name, "seeds": len(mse), "val MSE (last position)": float(np.mean(mse))}
         for j, part in enumerate(("past", "previous step", "past activation")):
-            lo, hi = metrics.bootstrap_ci(shares[:, j])
+            lo, hi = inference.bootstrap_ci(shares[:, j])
             row[f"share on {part}"], row[f"{part} 95% CI"] = float(shares[:, j].mean()), f"[{lo:.3g}, {hi:.3g}]"
         rows.append(row)
     for name in (MEMORYLESS, *(n for n in history_names(study) if study.models[n].context == 1 and n != MEMORYLESS)):
@@ -299,20 +298,23 @@ def _context_figure(study: Study, table: pd.DataFrame):
 # -- the claims -------------------------------------------------------------------------------------------------
 def gap_change(records: dict, full: tuple[str, str], other: tuple[str, str]) -> tuple[float, float, float, float]:
     """The memoryless GPT's lead (mean episode of b minus a) in `full` = (a, b) and in `other`: (lead in full,
-    lead in other, two-sided bootstrap p of their difference, resampling each model's seeds then episodes once
-    per draw, a model shared by both pairs resampled once)."""
-    names = list(dict.fromkeys((*full, *other)))
-    groups = {n: seed_groups(records, n, "val") for n in names}
-    mean = {n: float(np.concatenate(groups[n]).mean()) for n in names}
-    lead = lambda m, pair: m[pair[1]] - m[pair[0]]  # noqa: E731
-    rng = np.random.default_rng(0)
-    draws = []
-    for _ in range(RESAMPLES):
-        m = {n: metrics.seed_resample(groups[n], rng).mean() for n in names}
-        draws.append(lead(m, full) - lead(m, other))
-    draws = np.round(draws, 9)  # a difference of equal means is 0, not a rounding error's sign
-    p = min(1.0, 2 * min((draws <= 0).mean(), (draws >= 0).mean()))
-    return round(lead(mean, full), 9), round(lead(mean, other), 9), p, float(np.quantile(draws, 0.025))
+    lead in other, two-sided p of their difference and the lower end of its 95 % interval), over the models' run
+    means: the permutation of run labels where the change is two models' difference (a model shared by both
+    pairs cancels), Welch's t on the contrast of the run means otherwise."""
+    weights: dict[str, float] = {}
+    for pair, sign in ((full, 1.0), (other, -1.0)):
+        weights[pair[1]] = weights.get(pair[1], 0.0) + sign
+        weights[pair[0]] = weights.get(pair[0], 0.0) - sign
+    runs = {n: inference.run_means(seed_groups(records, n, "val")) for n in weights}
+    lead = lambda pair: runs[pair[1]].mean() - runs[pair[0]].mean()  # noqa: E731
+    used = {n: w for n, w in weights.items() if w != 0}
+    if sorted(used.values()) == [-1.0, 1.0]:
+        (hi, _), (lo, _) = sorted(used.items(), key=lambda kv: -kv[1])
+        p = inference.run_test(runs[hi], runs[lo]) if inference.testable(len(runs[hi]), len(runs[lo])) else np.nan
+        low = inference.difference_interval(runs[hi], runs[lo])[0]
+    else:
+        _, p, low = inference.contrast_test([runs[n] for n in used], list(used.values()))
+    return round(lead(full), 9), round(lead(other), 9), p, low
 
 
 def history_claims(claims, study: Study, records: dict) -> None:
@@ -333,15 +335,38 @@ def history_claims(claims, study: Study, records: dict) -> None:
         if not have(LARGE, MEMORYLESS, *pair):
             continue
         before, after, p, low = gap_change(records, (LARGE, MEMORYLESS), pair)
-        gap_exists = _lead_p(records, LARGE, MEMORYLESS) < 0.05 and before > 0
-        supported = None if not gap_exists else bool(after < before and p < 0.05)
+        lead = inference.compare_runs(*(seed_groups(records, n, "val") for n in (MEMORYLESS, LARGE)))
+        gap_exists = lead.testable and lead.p < 0.05 and before > 0
+        reason = (
+            ""
+            if gap_exists
+            else f"no lead of the memoryless GPT to close (over {lead.runs_a} vs {lead.runs_b} runs, p = {lead.p:.2g}"
+            + (
+                ")"
+                if lead.testable
+                else f"; the runs can reach p = {inference.smallest_p(lead.runs_a, lead.runs_b):.2g} at best)"
+            )
+        )
+        if gap_exists and not np.isfinite(p):
+            reason = "too few runs for the change"
         evidence = (
             f"the memoryless GPT's lead over context 32: {before:.3g} s with the full observation and its history, "
-            f"{after:.3g} s with {pair[0]} (its change {before - after:.3g} s, 95 % bootstrap lower end {low:.3g})"
+            f"{after:.3g} s with {pair[0]} (its change {before - after:.3g} s, 95 % lower end {low:.3g}, over runs)"
         )
-        if not gap_exists:
-            evidence += "; untestable: no significant lead of the memoryless GPT to close"
-        claims.add("copycat", "context gap", split, evidence, before, after, p, supported, after > before and p < 0.05)
+        claims.add(
+            "copycat",
+            "context gap",
+            split,
+            evidence,
+            before,
+            after,
+            p,
+            None if reason else bool(after < before and p < 0.05),
+            bool(after > before and p < 0.05),
+            test="runs: the change in the lead (permutation of run labels, or Welch's t on a contrast)",
+            runs=(lead.runs_a, lead.runs_b),
+            reason=reason,
+        )
     if reduced:
         for split, a, b in (
             ("val (context 32)", r32, LARGE),
@@ -350,11 +375,6 @@ def history_claims(claims, study: Study, records: dict) -> None:
         ):
             if have(a, b):
                 claims.compare("partial_observability", "paper", split, a, b, "val", length, "s", kind="as good")
-
-
-def _lead_p(records: dict, a: str, b: str) -> float:
-    va, vb = (np.concatenate(seed_groups(records, n, "val")) for n in (a, b))
-    return metrics.permutation_p(va, vb)
 
 
 # -- REPORT.md ---------------------------------------------------------------------------------------------------

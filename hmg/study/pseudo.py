@@ -12,19 +12,17 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from hmg.evaluate import metrics
 from hmg.io import save_table
 from hmg.learn.idm import Transitions, load_idm, train_idm, transition_error
 from hmg.study import verdicts
+from hmg.study.claims import PROTOCOLS
 from hmg.study.evaluation import interval, seed_groups
 from hmg.study.history import offline_errors
 from hmg.study.labels import IDM_RUN, idm_config
 from hmg.study.study import RIVAL, Study
-from hmg.study.verdicts import PROTOCOLS
 
 CLAIM_IDS = ("pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
 OFFLINE_MODELS = ("MoCapAct-Small", "HMG", "MoCapAct-Large", RIVAL)
-RESAMPLES = 2000
 
 
 def idm_table(study: Study, seeds=None) -> pd.DataFrame:
@@ -75,27 +73,6 @@ def _row(model: str, inputs: str, trained: str, measured: str, errors: list[floa
     }
 
 
-def recovered_share(records: dict, rng_seed: int = 0) -> tuple[float, float, float] | None:
-    """How much of the true labels' gain over Small the pseudo-labels recover on the validation behaviours:
-    (IDM-Large − Small) / (Large − Small) of the mean episode, with a 95 % bootstrap interval (seeds, then
-    episodes, of all three); None without the three models or without a gain to recover."""
-    groups = [seed_groups(records, n, "val") for n in (RIVAL, "MoCapAct-Small", "MoCapAct-Large")]
-    if not all(groups):
-        return None
-    share = lambda rival, small, large: (rival - small) / (large - small)  # noqa: E731
-    means = [np.concatenate(g).mean() for g in groups]
-    if means[2] <= means[1]:
-        return None
-    rng = np.random.default_rng(rng_seed)
-    draws = []
-    for _ in range(RESAMPLES):
-        rival, small, large = (metrics.seed_resample(g, rng).mean() for g in groups)
-        if large > small:
-            draws.append(share(rival, small, large))
-    low, high = np.percentile(draws, [2.5, 97.5])
-    return float(share(*means)), float(low), float(high)
-
-
 def pseudo_claims(claims, study: Study, records: dict) -> None:
     """`pseudo_labels_vs_pretraining` (IDM-Large outlasts HMG: both on Small's actions) and
     `pseudo_labels_vs_large` (IDM-Large as long as MoCapAct-Large) on every closed-loop protocol and the
@@ -108,13 +85,10 @@ def pseudo_claims(claims, study: Study, records: dict) -> None:
     error = verdicts.continuation_error(study)
     for claim, other, kind in zip(CLAIM_IDS, ("HMG", "MoCapAct-Large"), ("better", "as good")):
         claims.compare(claim, "continuation", "val", RIVAL, other, "val", error, "rad", a_better="lower", kind=kind)
-    share = recovered_share(records)
     for row in claims.rows:
         if row["claim"] in CLAIM_IDS:
             other = "HMG" if row["claim"] == CLAIM_IDS[0] else "MoCapAct-Large"
             row["evidence"] += "; " + "; ".join(verdicts.convergence(study, n) for n in (RIVAL, other))
-            if row["claim"] == CLAIM_IDS[1] and (row["protocol"], row["split"]) == ("paper", "val") and share:
-                row["evidence"] += f"; recovers {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of Large's lead"
 
 
 def report_section(study: Study, claims: pd.DataFrame, records: dict, tables: dict[str, str]) -> list[str]:
@@ -153,17 +127,20 @@ def _reading(study: Study, records: dict, claims: pd.DataFrame) -> list[str]:
     large, small = (np.concatenate(seed_groups(records, n, "val")).mean() for n in ("MoCapAct-Large", "MoCapAct-Small"))
     r, h, p = val["a"], val["b"], val["p"]
     better = RIVAL if r > h else "HMG"
-    significant = "significantly (p < 0.05)" if p < 0.05 else f"but not significantly (p = {p:.2g})"
+    significant = (
+        f"significantly (over runs, p = {p:.2g})" if p < 0.05 else f"but not significantly (over runs, p = {p:.2g})"
+    )
     out = [
         f"On the validation behaviours (the paper's protocol) {better} lasts longer, {significant}: {RIVAL} "
         f"{r:.2f} s [{rl:.2f}, {rh:.2f}] against HMG {h:.2f} s [{hl:.2f}, {hh:.2f}], a difference of {r - h:+.2f} s; "
         f"MoCapAct-Large {large:.2f} s and MoCapAct-Small {small:.2f} s."
     ]
-    share = recovered_share(records)
-    if share:
+    share = claims[(claims["claim"] == "recovered_share") & (claims["split"] == f"val ({RIVAL})")]
+    if len(share):
+        row = share.iloc[0]
         out.append(
-            f"The pseudo-labels recover {share[0]:.0%} [{share[1]:.0%}, {share[2]:.0%}] of Large's lead on Small "
-            f"({RIVAL} − Small over Large − Small; the interval is as wide as Large's lead is uncertain)."
+            f"The pseudo-labels recover {row['a']:.0%} [{row['low']:.0%}, {row['high']:.0%}] of Large's lead on Small "
+            f"({RIVAL} − Small over Large − Small, over runs; {row['verdict']})."
         )
     if len(others):
         listed = "; ".join(

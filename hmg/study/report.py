@@ -1,5 +1,5 @@
 """REPORT.md: each of the paper's tables beside ours, and one verdict per claim, protocol and split with
-intervals (seeds, then episodes) and a permutation p-value."""
+intervals (runs, then episodes) and a run-level test (hmg.evaluate.inference)."""
 
 from __future__ import annotations
 
@@ -15,10 +15,11 @@ from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT
 from hmg.paths import ROOT
 from hmg.study import history, pseudo, verdicts
+from hmg.study.claims import CLAIMS, COLUMNS, PROTOCOLS, Claims
 from hmg.study.evaluation import interval, per_seed, pooled, stress_tables
 from hmg.study.study import MODELS, Study
 from hmg.study.training import training_rule
-from hmg.study.verdicts import CLAIMS, PROTOCOLS, Claims, convergence
+from hmg.study.verdicts import convergence
 
 # The paper's numbers (hmg-paper.tex): durability on its 63 validation clips, and its Table of scores.
 PAPER_DURABILITY = {"HMG": ("9 of 63", 8.630), "MoCapAct-Large": ("5 of 63", 8.082)}
@@ -66,13 +67,12 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
     x = _Inputs(study, records, scores, curves)
     claims = _claims(x).table()
     if len(claims):
-        write_text(
-            study.figures / "claims.csv",
-            claims[["claim", "protocol", "split", "a", "b", "p", "verdict"]].to_csv(index=False),
-        )
+        write_text(study.figures / "claims.csv", claims[list(COLUMNS)].to_csv(index=False))
+        verdicts.recovered_share_outputs(study, claims)
     lines = [
         *_introduction(x),
         *_premise(x, claims),
+        *_recovered(x, claims),
         *_scale(x),
         *_paper_protocol(x),
         *_scaling(x),
@@ -83,12 +83,20 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         *pseudo.report_section(x.study, claims, x.records, {"idm": x.read("idm")}),
         "## The paper's claims, and ours",
         "",
-        '*supported*: the direction the claim states and p < 0.05 (for "about as long" and "at least as good": '
-        "not significantly worse); *contradicted*: the opposite direction with p < 0.05; *not supported*: no "
-        "significant difference, or a saturated protocol; *untestable*: the comparison cannot tell here (a "
-        "data-efficiency claim where the premise does not hold on the same protocol and split, or where a side "
-        "was not trained to its best: a seed that ran to its step cap). `a` and `b` are "
-        "the two sides' values (`claims.csv`).",
+        "The replicate is the training run: p is the run-level test's (`test`: the permutation of run labels over "
+        "the runs' mean episodes, exact where the arrangements are few), `low` and `high` the run-level 95 % interval "
+        "of A − B (that test inverted), `detectable` the smallest true difference the design detects with 80 % "
+        "power at its run counts and observed between-run spread, `p (paired prompts)` the second reading that "
+        'pairs the two models\' episodes on the same prompts (`docs/protocols.md`, "Inference"). '
+        '*supported*: the direction the claim states and p < 0.05; for "about as long", "at least as good" and '
+        '"costs nothing" (non-inferiority), the interval\'s worse end inside the margin (a tenth of the reference '
+        "model's mean), else *not shown*; *contradicted*: the opposite direction with p < 0.05 (for "
+        "non-inferiority: the whole interval beyond the margin); *not supported*: no significant difference (then "
+        "no true difference above `detectable` is likely to have been missed); *measured*: a measurement with its "
+        "interval; *untestable*: the comparison cannot tell here (`reason`: too few runs for the test to reach "
+        "p < 0.05 at all, a data-efficiency claim where the premise does not hold on the same protocol and split, "
+        "or a side not trained to its best: a run that ran to its step cap). `a` and `b` are the two sides' means "
+        "of run means (`claims.csv`).",
         "",
         _claims_markdown(claims) if len(claims) else "(no claims could be tested)",
         "",
@@ -103,8 +111,24 @@ def _claims_markdown(claims: pd.DataFrame) -> str:
         claim=[f"`{c}`: {CLAIMS[c]}" for c in claims["claim"]],
         protocol=[PROTOCOLS[p] for p in claims["protocol"]],
         p=["–" if np.isnan(p) else f"{p:.2g}" for p in claims["p"]],
+        runs=[f"{a} vs {b}" if b else (str(a) if a else "") for a, b in zip(claims["runs a"], claims["runs b"])],
     )
-    return _markdown(shown[["claim", "protocol", "split", "evidence", "p", "verdict"]])
+    return _markdown(shown[["claim", "protocol", "split", "evidence", "runs", "p", "verdict"]])
+
+
+def _recovered(x: _Inputs, claims: pd.DataFrame) -> list[str]:
+    """The headline of data efficiency: how much of Large's lead over Small each model recovers."""
+    table = x.read("recovered_share")
+    if not table:
+        return []
+    return [
+        "## How much of the data's gain does pretraining recover?",
+        "",
+        "![recovered share](recovered_share.png)",
+        "",
+        table,
+        "",
+    ]
 
 
 def _introduction(x: _Inputs) -> list[str]:
@@ -119,8 +143,10 @@ def _introduction(x: _Inputs) -> list[str]:
         "sizes of the scaling curve (HMG on ¼ and ½ of Small among them) and for the memoryless baseline; "
         f"pretraining runs {list(cfg.pretrain_seeds)}, fine-tuning seed s starting from run s mod "
         f"{len(cfg.pretrain_seeds)}. All models see "
-        "the same prompts (paired episodes). Intervals are 95 % bootstrap intervals that resample training seeds, "
-        "then episodes; p-values are two-sided permutation tests over the pooled episodes.",
+        "the same prompts (paired episodes). A model's interval is a 95 % bootstrap interval that resamples its "
+        "training runs, then episodes; a comparison's p-value and interval come from a test whose replicate is the "
+        "training run (the permutation of run labels over the runs' mean episodes), with the paired-prompts test as "
+        "a second reading.",
         "",
         *_release_protocol(x),
     ]
@@ -400,61 +426,14 @@ def _claims(x: _Inputs) -> Claims:
         ]
         for claim, a, b, kind in pairs:
             claims.compare(claim, protocol, split, a, b, condition, value, unit, kind=kind)
-    ablation = ("HMG-quarter", "HMG-half", "MoCapAct-Small", "MoCapAct-Large")
-    if set(ablation) <= set(present):
-        mean = {n: metrics.seconds(pooled(records, n, "val")).mean() for n in ablation}
-        p_small = {
-            n: metrics.permutation_p(
-                metrics.seconds(pooled(records, n, "val")), metrics.seconds(pooled(records, "MoCapAct-Small", "val"))
-            )
-            for n in ("HMG-quarter", "HMG-half")
-        }
-        lo, hi = mean["MoCapAct-Small"], mean["MoCapAct-Large"]
-        claims.add(
-            "fractions_between",
-            "paper",
-            "val",
-            f"¼ {mean['HMG-quarter']:.2f} s (p = {p_small['HMG-quarter']:.2g} vs Small), ½ {mean['HMG-half']:.2f} s "
-            f"(p = {p_small['HMG-half']:.2g}); Small {lo:.2f} s, Large {hi:.2f} s",
-            mean["HMG-quarter"],
-            mean["HMG-half"],
-            max(p_small.values()),
-            all(lo < mean[n] <= hi for n in ("HMG-quarter", "HMG-half")),
-        )
+    verdicts.fractions_between(claims, records, present)
     verdicts.small_beyond_5s(claims, records, cap)
     verdicts.scratch_trend(claims, x.study, records)
     if x.curves:
         verdicts.quicker_claims(claims, x.study, x.curves)
     if x.scores_compare:
         scores = x.scores.set_index("model")
-        by_model = {n: pooled(records, n, "val") for n in ("HMG", "MoCapAct-Large")}
-        aligned = metrics.aligned_displacement(by_model)
-        p_ade = metrics.permutation_p(aligned["HMG"][:, 0], aligned["MoCapAct-Large"][:, 0])
-        p_fde = metrics.permutation_p(aligned["HMG"][:, 1], aligned["MoCapAct-Large"][:, 1])
-        better = {k: scores.loc["HMG", k] <= scores.loc["MoCapAct-Large", k] for k in ("FID", "ADE", "FDE")}
-        claims.add(
-            "scores_at_least_large",
-            "scores",
-            "val",
-            "FID {:.3g} {} vs {:.3g} {}; ADE {:.3g} vs {:.3g} (p = {:.2g}); FDE {:.3g} vs {:.3g} (p = {:.2g})".format(
-                scores.loc["HMG", "FID"],
-                scores.loc["HMG", "FID 95% CI"],
-                scores.loc["MoCapAct-Large", "FID"],
-                scores.loc["MoCapAct-Large", "FID 95% CI"],
-                scores.loc["HMG", "ADE"],
-                scores.loc["MoCapAct-Large", "ADE"],
-                p_ade,
-                scores.loc["HMG", "FDE"],
-                scores.loc["MoCapAct-Large", "FDE"],
-                p_fde,
-            ),
-            scores.loc["HMG", "FID"],
-            scores.loc["MoCapAct-Large", "FID"],
-            max(p_ade, p_fde),
-            None
-            if np.isnan(scores.loc["HMG", "FID"])
-            else all(better[k] or p >= 0.05 for k, p in (("ADE", p_ade), ("FDE", p_fde))) and better["FID"],
-        )
+        verdicts.scores_at_least_large(claims, records, scores)
         div, div_pm = scores.loc["HMG", "DIV"], scores.loc["HMG", "DIV ± (95%)"]
         rdiv, rdiv_pm = scores.loc["Real", "DIV"], scores.loc["Real", "DIV ± (95%)"]
         claims.add(
@@ -466,6 +445,7 @@ def _claims(x: _Inputs) -> Claims:
             rdiv,
             np.nan,
             abs(div - rdiv) > div_pm + rdiv_pm if np.isfinite(div) and np.isfinite(rdiv) else None,
+            test="draws: 20 seeded draws of DIV's feature pairs per model (the paper's measure)",
         )
     error = verdicts.continuation_error(x.study)
     for claim, a, b in (
@@ -479,6 +459,7 @@ def _claims(x: _Inputs) -> Claims:
         )
     history.history_claims(claims, x.study, records)
     pseudo.pseudo_claims(claims, x.study, records)
+    verdicts.recovered_shares(claims, records)
     claims.gate()
     verdicts.gate_on_convergence(claims, x.study)
     return claims

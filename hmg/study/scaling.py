@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.ticker import NullFormatter
 
-from hmg.evaluate import metrics
+from hmg.evaluate import inference
 from hmg.io import save_figure, save_table
 from hmg.mocapact.dataset import describe, kept_episodes, read_split
 from hmg.study.evaluation import interval, seed_groups
@@ -176,8 +176,8 @@ def data_worth(study: Study, records: dict) -> pd.DataFrame:
         at, relation = crossing(log_n, lengths, float(np.concatenate(groups).mean()))
         draws = []
         for _ in range(RESAMPLES):
-            curve = np.array([metrics.seed_resample(g, rng).mean() for g in scratch_groups])
-            draws.append(np.exp(crossing(log_n, curve, metrics.seed_resample(groups, rng).mean())[0]) / n_ft)
+            curve = np.array([inference.seed_resample(g, rng).mean() for g in scratch_groups])
+            draws.append(np.exp(crossing(log_n, curve, inference.seed_resample(groups, rng).mean())[0]) / n_ft)
         # beyond the curve's ends the multiplier is a bound, the end of the curve, with no interval
         low, high = np.percentile(draws, [2.5, 97.5]) if relation == "=" else (np.nan, np.nan)
         multiplier = float(np.exp(at) / n_ft)

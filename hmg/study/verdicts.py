@@ -1,7 +1,8 @@
-"""The verdicts: the claims and their table (`Claims`: one row per claim, protocol and split, with the
-evidence and a permutation p-value), gated on the premise and on training (whether each side of a
-comparison was trained to its best, stopped by patience); the quicker claim from the closed-loop curves,
-Small's 5-s limit by its median, and the trend of the from-scratch curve over its sizes."""
+"""The verdicts, measured into the claims' table (hmg.study.claims): the protocols a comparison runs on, the
+gate on training (whether each side of a comparison was trained to its best, stopped by patience), the
+quicker claim from the closed-loop curves, Small's 5-s limit by its median, the trend of the from-scratch
+curve over its sizes, HMG on fractions of Small, the prediction scores, and the share of Large's lead that
+a model recovers."""
 
 from __future__ import annotations
 
@@ -11,59 +12,14 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from hmg.evaluate import metrics
+from hmg.evaluate import inference, metrics
+from hmg.io import save_figure, save_table
 from hmg.mocapact.layout import CONTROL_TIMESTEP
 from hmg.study import curves
-from hmg.study.evaluation import seed_groups
+from hmg.study.claims import GATED_ON_CONVERGENCE, NON_INFERIORITY, RUN_TEST, Claims
+from hmg.study.evaluation import per_seed, seed_groups
 from hmg.study.scaling import transitions
-from hmg.study.study import Study
-
-# A data-efficiency claim compares models trained to their best: every seed of each side stopped by patience.
-GATED_ON_CONVERGENCE = {
-    "data_efficiency": ("HMG", "MoCapAct-Small"),
-    "fractions_between": ("HMG-quarter", "HMG-half", "MoCapAct-Small"),
-}
-
-
-# The claims: id -> statement (the paper's first, then ours).
-CLAIMS = {
-    "premise": "MoCapAct-Large outlasts MoCapAct-Small: ten times the data helps a model trained from scratch",
-    "data_efficiency": "HMG outlasts MoCapAct-Small: pretraining on observations makes the action data go further",
-    "as_long_as_large": "HMG controls about as long as MoCapAct-Large (not significantly shorter)",
-    "fractions_between": "HMG on ¼ and ½ of Small lies between MoCapAct-Small and MoCapAct-Large",
-    "small_fails_beyond_5s": "MoCapAct-Small cannot generate beyond about 5 s (its median episode is shorter)",
-    "quicker": "HMG reaches MoCapAct-Small's best mean episode length in fewer optimiser steps than Small",
-    "scores_at_least_large": "HMG's FID, ADE and FDE are at least as good as MoCapAct-Large's",
-    "div_vs_real": "HMG's DIV deviates from Real's (paper: 8.22 vs 7.53)",
-    "context_matters": "The GPT's context matters: MoCapAct-Large continues the prompt better than the memoryless GPT",
-    "context_robust": "Ours: the GPT's context makes MoCapAct-Large more robust than the memoryless GPT",
-    "pretraining_continuation": "Ours: pretraining helps the continuation (HMG closer to the reference than Small)",
-    "small_robust_to_noise": "Ours: MoCapAct-Small is more robust to execution noise than MoCapAct-Large",
-    "more_data_helps_scratch": "Ours: from scratch, the larger the training set the longer the episodes (rank trend)",
-    "context_helps": "Ours: the GPT with 32 observations of context outlasts the same GPT with one, on the same data",
-    "copycat": "Ours: the memoryless GPT's lead closes when the past-action channel is removed or the history is "
-    "dropped out in training",
-    "partial_observability": "Ours: the reduced observation set (study.reduced_observations) costs nothing in closed "
-    "loop (not significantly shorter), from scratch and for HMG",
-    "pseudo_labels_vs_pretraining": "Ours: on the same data (Small's actions, Large's observations), cloning on Large "
-    "labelled by an inverse-dynamics model trained on Small (IDM-Large) outlasts pretraining and fine-tuning (HMG)",
-    "pseudo_labels_vs_large": "Ours: IDM-Large controls about as long as MoCapAct-Large (not significantly shorter): "
-    "the pseudo-labels recover the true labels' value",
-}
-# Claims about data efficiency only mean something where more data helps from scratch on the same measure (the
-# episode-length protocols, where the premise is measured; the continuation has no premise).
-GATED_ON_PREMISE = ("data_efficiency", "fractions_between", "pseudo_labels_vs_pretraining", "pseudo_labels_vs_large")
-EPISODE_PROTOCOLS = ("paper", "push", "noise")
-PROTOCOLS = {
-    "paper": "the paper's protocol",
-    "push": "stress: pushes",
-    "noise": "stress: long horizon, execution noise",
-    "continuation": "continuation after the prompt",
-    "scores": "motion prediction scores",
-    "curves (fine-tuning)": "closed-loop curves, fine-tuning steps",
-    "curves (with pretraining)": "closed-loop curves, pretraining steps added",
-    "context gap": "the paper's protocol: the memoryless GPT's lead over context 32",
-}
+from hmg.study.study import RIVAL, Study
 
 
 def closed_loop_protocols(study: Study) -> list[tuple]:
@@ -86,94 +42,6 @@ def continuation_error(study: Study):
     return lambda recs: metrics.continuation_error(recs, steps, {})[:, 0]
 
 
-class Claims:
-    """The verdict table: one row per (claim, protocol, split) with the evidence and a permutation p-value."""
-
-    def __init__(self, records: dict):
-        self.records, self.rows = records, []
-
-    def compare(
-        self,
-        claim: str,
-        protocol: str,
-        split: str,
-        a: str,
-        b: str,
-        condition,
-        value,
-        unit: str,
-        a_better: str = "higher",
-        kind: str = "better",
-    ) -> None:
-        """kind: `better` (A beats B: A better and p < 0.05) or `as good` (A not significantly worse)."""
-        ga, gb = (seed_groups(self.records, n, condition, value) for n in (a, b))
-        if not ga or not gb:
-            return
-        va, vb = np.concatenate(ga), np.concatenate(gb)
-        ma, mb = np.nanmean(va), np.nanmean(vb)
-        (la, ha), (lb, hb) = metrics.seed_bootstrap_ci(ga), metrics.seed_bootstrap_ci(gb)
-        p = metrics.permutation_p(va, vb)
-        a_ahead = ma > mb if a_better == "higher" else ma < mb
-        ok = (a_ahead and p < 0.05) if kind == "better" else (a_ahead or p >= 0.05)
-        evidence = (
-            f"{a} {ma:.3g} [{la:.3g}, {ha:.3g}] vs {b} {mb:.3g} [{lb:.3g}, {hb:.3g}] {unit} "
-            f"({len(ga)} vs {len(gb)} seeds, {len(va)} vs {len(vb)} episodes)"
-        )
-        contradicted = ma != mb and not a_ahead and p < 0.05
-        self.add(claim, protocol, split, evidence, ma, mb, p, ok, contradicted)
-
-    def add(
-        self,
-        claim: str,
-        protocol: str,
-        split: str,
-        evidence: str,
-        a: float,
-        b: float,
-        p: float,
-        supported: bool | None,
-        contradicted: bool = False,
-    ) -> None:
-        verdict = (
-            "untestable"
-            if supported is None
-            else "supported"
-            if supported
-            else "contradicted"
-            if contradicted
-            else "not supported"
-        )
-        self.rows.append(
-            {
-                "claim": claim,
-                "protocol": protocol,
-                "split": split,
-                "a": float(a),
-                "b": float(b),
-                "p": float(p),
-                "verdict": verdict,
-                "evidence": evidence,
-            }
-        )
-
-    def gate(self) -> None:
-        """A data-efficiency verdict is untestable where the premise does not hold on its protocol and split (an
-        episode-length protocol)."""
-        premise = {(r["protocol"], r["split"]): r["verdict"] for r in self.rows if r["claim"] == "premise"}
-        for r in self.rows:
-            held = premise.get((r["protocol"], r["split"]))
-            if r["claim"] in GATED_ON_PREMISE and r["protocol"] in EPISODE_PROTOCOLS and held != "supported":
-                r["evidence"] += (
-                    f"; untestable: the premise is {held or 'not measured'} here ({r['verdict']} otherwise)"
-                )
-                r["verdict"] = "untestable"
-
-    def table(self) -> pd.DataFrame:
-        """The rows grouped by claim in CLAIMS' order, with their statements."""
-        order = list(CLAIMS)
-        return pd.DataFrame(sorted(self.rows, key=lambda r: order.index(r["claim"])))
-
-
 def stopped_by_patience(study: Study, name: str, seeds=None) -> tuple[int, int]:
     """(seeds of a model whose run stopped by patience, its seeds with a finished run)."""
     records = [study.run_dir(study.models[name], s) / "record.json" for s in study.seeds_of(name, seeds)]
@@ -191,15 +59,11 @@ def gate_on_convergence(claims, study: Study, seeds=None) -> None:
     `as_long_as_large` says whether MoCapAct-Large converged."""
     for row in claims.rows:
         if row["claim"] in GATED_ON_CONVERGENCE:
-            sides = GATED_ON_CONVERGENCE[row["claim"]]
+            sides = row.get("sides", GATED_ON_CONVERGENCE[row["claim"]])
             short = [n for n in sides if n in study.models and _not_converged(study, n, seeds)]
             if short:
-                row["evidence"] += (
-                    "; untestable: not trained to its best ("
-                    + "; ".join(convergence(study, n, seeds) for n in short)
-                    + f") ({row['verdict']} otherwise)"
-                )
-                row["verdict"] = "untestable"
+                reason = "not trained to its best (" + "; ".join(convergence(study, n, seeds) for n in short) + ")"
+                claims.untestable(row, reason)
         elif row["claim"] == "as_long_as_large":
             row["evidence"] += "; " + convergence(study, "MoCapAct-Large", seeds)
 
@@ -217,7 +81,7 @@ def small_beyond_5s(claims, records: dict, cap: float) -> None:
         return
     values = np.concatenate(groups)
     median = float(np.median(values))
-    low, high = metrics.seed_bootstrap_ci(groups, statistic=np.median)
+    low, high = inference.seed_bootstrap_ci(groups, statistic=np.median)
     claims.add(
         "small_fails_beyond_5s",
         "paper",
@@ -229,6 +93,10 @@ def small_beyond_5s(claims, records: dict, cap: float) -> None:
         np.nan,
         (high < 5.0) if cap > 5.0 else None,
         contradicted=low > 5.0,
+        test="runs, then episodes: bootstrap of the median",
+        runs=(len(groups), 0),
+        interval=(low, high),
+        reason="" if cap > 5.0 else f"the episode cap {cap:g} s is not above 5 s",
     )
 
 
@@ -254,6 +122,8 @@ def scratch_trend(claims, study: Study, records: dict) -> None:
         p,
         bool(rho > 0 and p < 0.05),
         contradicted=bool(rho < 0 and p < 0.05),
+        test="runs: Spearman over (size, run) points",
+        runs=(len(points), 0),
     )
 
 
@@ -282,6 +152,7 @@ def quicker_claims(claims, study: Study, lengths: dict) -> dict | None:
             1 - share,
             share >= 0.95,
             contradicted=race["share_later"][protocol] >= 0.95,
+            test="runs, then episodes: bootstrap of the race",
         )
     return race
 
@@ -305,3 +176,188 @@ def paper_rule_reading(study: Study, lengths: dict) -> str:
         f"{n} seeds, {k} stopped by patience); at a fifth of that, step {fifth} (curve point {hmg[0]}), HMG lasts "
         f"{hmg[1]:.2f} s on the curves' protocol against Small's best models' {small_best:.2f} s."
     )
+
+
+FRACTIONS = ("HMG-quarter", "HMG-half")
+
+
+def fractions_between(claims: Claims, records: dict, present) -> None:
+    """`fractions_between`: HMG on ¼ and on ½ of Small each outlasts MoCapAct-Small (run-level, p < 0.05) and
+    lasts at most as long as MoCapAct-Large; contradicted where either is significantly shorter than Small."""
+    names = (*FRACTIONS, "MoCapAct-Small", "MoCapAct-Large")
+    if not set(names) <= set(present):
+        return
+    groups = {n: seed_groups(records, n, "val") for n in names}
+    mean = {n: float(inference.run_means(g).mean()) for n, g in groups.items()}
+    vs_small = {n: inference.compare_runs(groups[n], groups["MoCapAct-Small"]) for n in FRACTIONS}
+    lo, hi = mean["MoCapAct-Small"], mean["MoCapAct-Large"]
+    testable = all(c.testable for c in vs_small.values())
+    worst = max(vs_small.values(), key=lambda c: np.nan_to_num(c.p, nan=2.0))  # an untested side first
+    claims.add(
+        "fractions_between",
+        "paper",
+        "val",
+        "; ".join(
+            f"{n} {mean[n]:.2f} s (A − Small {c.difference:+.2f} [{c.low:.2f}, {c.high:.2f}], {c.runs_a} vs "
+            f"{c.runs_b} runs, p = {c.p:.2g})"
+            for n, c in vs_small.items()
+        )
+        + f"; Small {lo:.2f} s, Large {hi:.2f} s",
+        mean["HMG-quarter"],
+        mean["HMG-half"],
+        worst.p,
+        all(c.difference > 0 and c.p < 0.05 and mean[n] <= hi for n, c in vs_small.items()) if testable else None,
+        contradicted=any(c.difference < 0 and c.p < 0.05 for c in vs_small.values()),
+        test=RUN_TEST,
+        runs=(min(c.runs_a for c in vs_small.values()), worst.runs_b),
+        detectable=max(c.detectable for c in vs_small.values()),
+        reason=""
+        if testable
+        else f"too few runs: {worst.runs_a} vs {worst.runs_b} can reach p = "
+        f"{inference.smallest_p(worst.runs_a, worst.runs_b):.2g} at best",
+    )
+
+
+def scores_at_least_large(claims: Claims, records: dict, scores: pd.DataFrame) -> None:
+    """`scores_at_least_large`: HMG's FID at most MoCapAct-Large's (one number per model, over all runs' windows),
+    and its ADE and FDE non-inferior to Large's over runs (each run's mean over the prompts, every episode cut to
+    the steps all runs have; margin a tenth of Large's)."""
+    runs = {(n, i): recs for n in ("HMG", "MoCapAct-Large") for i, recs in enumerate(per_seed(records, n, "val"))}
+    aligned = metrics.aligned_displacement(runs)
+    compared, parts = {}, []
+    for j, name in enumerate(("ADE", "FDE")):
+        per_run = {
+            n: [[np.nanmean(a[:, j])] for (m, _), a in aligned.items() if m == n] for n in ("HMG", "MoCapAct-Large")
+        }
+        by_prompt = {n: np.nanmean([a[:, j] for (m, _), a in aligned.items() if m == n], axis=0) for n in per_run}
+        large = np.nanmean(inference.run_means(per_run["MoCapAct-Large"]))
+        c = inference.compare_runs(
+            per_run["HMG"],
+            per_run["MoCapAct-Large"],
+            inference.MARGIN * large,
+            by_prompt["HMG"] - by_prompt["MoCapAct-Large"],
+        )
+        compared[name] = c
+        parts.append(
+            f"{name} {c.mean_a:.3g} vs {c.mean_b:.3g} (A − B {c.difference:+.3g} [{c.low:.3g}, {c.high:.3g}] over "
+            f"{c.runs_a} vs {c.runs_b} runs, margin {c.margin:.3g}, paired prompts p = {c.p_paired:.2g})"
+        )
+    fid, large_fid = scores.loc["HMG", "FID"], scores.loc["MoCapAct-Large", "FID"]
+    ade = compared["ADE"]
+    testable = ade.testable and np.isfinite(fid)
+    claims.add(
+        "scores_at_least_large",
+        "scores",
+        "val",
+        f"FID {fid:.3g} {scores.loc['HMG', 'FID 95% CI']} vs {large_fid:.3g} "
+        f"{scores.loc['MoCapAct-Large', 'FID 95% CI']} (one number per model; its interval over episodes); "
+        + "; ".join(parts),
+        fid,
+        large_fid,
+        max((c.p for c in compared.values()), key=lambda p: np.nan_to_num(p, nan=2.0)),
+        bool(fid <= large_fid and all(c.non_inferior(higher_is_better=False) for c in compared.values()))
+        if testable
+        else None,
+        contradicted=any(c.inferior(higher_is_better=False) for c in compared.values()),
+        test=NON_INFERIORITY + " (ADE, FDE); FID by its value",
+        runs=(ade.runs_a, ade.runs_b),
+        margin=ade.margin,
+        detectable=ade.detectable,
+        interval=(ade.low, ade.high),
+        p_paired=ade.p_paired,
+        reason="" if testable else "too few runs for the run-level test, or no FID",
+        unshown="not shown",
+    )
+
+
+# The share of Large's lead that a model recovers: the headline of data efficiency.
+RECOVERERS = ("HMG", "HMG-half", "HMG-quarter", RIVAL)
+
+
+def recovered_shares(claims: Claims, records: dict) -> None:
+    """`recovered_share` rows: (model − MoCapAct-Small) / (MoCapAct-Large − MoCapAct-Small) of run means on the
+    paper's protocol (validation), with a run-level interval; a measurement, untestable where the premise does
+    not hold (claims.gate)."""
+    small, large = (seed_groups(records, n, "val") for n in ("MoCapAct-Small", "MoCapAct-Large"))
+    if not small or not large:
+        return
+    lows, highs = inference.run_means(small), inference.run_means(large)
+    for name in RECOVERERS:
+        groups = seed_groups(records, name, "val")
+        if not groups:
+            continue
+        runs = inference.run_means(groups)
+        share, low, high = inference.recovered_share(runs, lows, highs)
+        claims.add(
+            "recovered_share",
+            "paper",
+            f"val ({name})",
+            f"{name} {runs.mean():.3g} s, MoCapAct-Small {lows.mean():.3g} s, MoCapAct-Large {highs.mean():.3g} s "
+            f"({len(runs)}, {len(lows)} and {len(highs)} runs): {share:.0%} [{low:.0%}, {high:.0%}] of Large's lead",
+            share,
+            1.0,
+            np.nan,
+            False,
+            test="runs: bootstrap of the share, each model's runs resampled",
+            runs=(len(runs), len(highs)),
+            interval=(low, high),
+            unshown="measured",
+            difference=np.nan,
+        )
+        # Gated on the premise of the paper's protocol (validation) and on the model's and Small's training.
+        claims.rows[-1] |= {"premise_at": ("paper", "val"), "sides": (name, "MoCapAct-Small") if name != RIVAL else ()}
+
+
+def recovered_share_outputs(study: Study, claims: pd.DataFrame) -> None:
+    """`recovered_share.{md,csv,tex,png,pdf}`: the rows of `recovered_share`, and a figure of the shares with
+    their intervals between Small (0) and Large (1)."""
+    rows = claims[claims["claim"] == "recovered_share"] if len(claims) else claims
+    if not len(rows):
+        return
+    table = pd.DataFrame(
+        {
+            "model": [s[len("val (") : -1] for s in rows["split"]],
+            "runs": rows["runs a"],
+            "share of Large's lead": rows["a"],
+            "low": rows["low"],
+            "high": rows["high"],
+            "verdict": rows["verdict"],
+            "reason": rows["reason"],
+        }
+    )
+    save_table(
+        table,
+        study.figures,
+        "recovered_share",
+        f"The share of MoCapAct-Large's lead over MoCapAct-Small that each model recovers, scale `{study.scale}`: "
+        "(model − Small) / (Large − Small) of the runs' mean episodes on the paper's protocol (validation); 95 % "
+        "interval resampling each model's runs. Untestable where Large's lead is not significant over runs.",
+    )
+    save_figure(_share_figure(table), study.figures, "recovered_share")
+
+
+def _share_figure(table: pd.DataFrame):
+    """Each model's share with its interval; an interval unbounded on one side (Large's lead not certain in the
+    resamples) is drawn dotted to the edge of the plot."""
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (matplotlib only where a figure is made)
+
+    fig, ax = plt.subplots(figsize=(5.5, 0.8 + 0.55 * len(table)))
+    y = np.arange(len(table))[::-1]
+    share, low, high = (table[c].to_numpy(dtype=float) for c in ("share of Large's lead", "low", "high"))
+    seen = np.concatenate([share, low, high, [0.0, 1.0]])
+    seen = seen[np.isfinite(seen)]
+    edge = (seen.min() - 0.25 * np.ptp(seen), seen.max() + 0.25 * np.ptp(seen))
+    for yi, s, lo, hi in zip(y, share, low, high):
+        bounded = np.isfinite(lo) and np.isfinite(hi)
+        if not (np.isnan(lo) or np.isnan(hi)):
+            ax.hlines(yi, max(lo, edge[0]), min(hi, edge[1]), color="C0", ls="-" if bounded else ":")
+        ax.plot(s, yi, "o", color="C0")
+    for v, label in ((0, "Small"), (1, "Large")):
+        ax.axvline(v, color="grey", ls="--", lw=1)
+        ax.annotate(label, (v, 1.0), xycoords=("data", "axes fraction"), ha="center", va="bottom", fontsize=8)
+    ax.set_xlim(edge)
+    ax.set_yticks(y, [f"{m} ({v})" for m, v in zip(table["model"], table["verdict"])])
+    ax.set_xlabel("share of MoCapAct-Large's lead over MoCapAct-Small\n(95 % interval over runs)")
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    return fig
