@@ -40,8 +40,8 @@ $(ENV): environment.lock pyproject.toml
 	touch $@
 
 test: $(ENV)
-	$(PY) -m ruff check hmg tests
-	$(PY) -m ruff format --check hmg tests
+	$(PY) -m ruff check hmg tests notebooks
+	$(PY) -m ruff format --check hmg tests notebooks
 	$(PY) -m pytest
 
 # The collection resumes where a killed run stopped, and rebuilds when its parameters or code change.

@@ -1,6 +1,6 @@
 """A study notebook's parameters, checked before it runs: papermill only warns about a parameter the
 notebook does not declare and runs on with the defaults, so a typo would give results of settings
-nobody asked for. Each notebook calls `check_parameters(In, globals())` right after its parameters."""
+nobody asked for. Each notebook calls `check_parameters(globals())` right after its parameters."""
 
 from __future__ import annotations
 
@@ -22,10 +22,12 @@ def _assignments(source: str) -> dict[str, object]:
     return out
 
 
-def check_parameters(cells: list[str], namespace: dict) -> None:
+def check_parameters(namespace: dict) -> None:
     """Refuse parameters that the notebook does not declare, and values whose type differs from the
-    declared default's. `cells`: the sources of the cells run so far (IPython's `In`), in which papermill's
-    injected cell directly follows the parameters cell; without one (run by hand) there is nothing to check."""
+    declared default's. `namespace`: the notebook's `globals()`, whose `In` (IPython's input history) holds
+    the sources of the cells run so far, in which papermill's injected cell directly follows the parameters
+    cell; without one (run by hand, or outside IPython) there is nothing to check."""
+    cells = namespace.get("In", [])
     injected = [i for i, source in enumerate(cells) if i > 0 and source.startswith(INJECTED)]
     if not injected:
         return
