@@ -24,7 +24,7 @@ from hmg.config import (
     load_params,
 )
 from hmg.io import reclaim_temporaries
-from hmg.paths import RunPaths
+from hmg.paths import MissingStep, RunPaths, shown
 
 BAD_INPUT = 2
 
@@ -156,6 +156,13 @@ def train(args) -> int:
     source, given = _overrides(args, args.config_fields)
     cfg = params.train_config(args.regime, source, **given)
     paths = _runs(params, args)
+    if cfg.data in ("small", "large"):
+        paths.require_data()
+    if cfg.init and not Path(cfg.init).exists():
+        pretrain = f"`python -m hmg train pretrain --scale {params.scale}`"
+        raise MissingStep(
+            f"no pretraining run at {shown(cfg.init)}: train one with {paths.make_command('pretrain', pretrain)}"
+        )
     out = Path(args.out) if args.out else paths.models / cfg.name
     record = train_run(cfg, out, paths, progress=not args.quiet)
     if int(os.environ.get("RANK", 0)) == 0:
@@ -179,6 +186,12 @@ def evaluate(args) -> int:
             "study's protocols (train, val, push<N>, long), so the study never overwrites the record"
         )
     paths = _runs(params, args)
+    paths.require_data()
+    if args.model and not Path(args.model).exists():
+        models = f"`python -m hmg train REGIME --scale {params.scale}`"
+        raise MissingStep(
+            f"no trained model at {shown(args.model)}: train it with {paths.make_command('models', models)}"
+        )
     data_dir = paths.dataset("large")
     names = read_split(data_dir, args.split)
     run, training_seed = "expert", None
@@ -219,7 +232,9 @@ def calibrate(args) -> int:
     from hmg.study.calibrate import calibrate as sweep  # noqa: PLC0415
     from hmg.study.study import open_study  # noqa: PLC0415
 
-    print(sweep(open_study(args.scale, args.runs), progress=not args.quiet).to_string(index=False))
+    study = open_study(args.scale, args.runs)
+    study.paths.require_data()
+    print(sweep(study, progress=not args.quiet).to_string(index=False))
     return 0
 
 
@@ -249,6 +264,7 @@ def divergence(args) -> int:
 
     params = load_params(args.scale)
     paths = RunPaths.for_scale(params.scale, args.runs)
+    paths.require_data()
     if args.seconds <= 0:
         raise ValueError(f"--seconds {args.seconds}: expected > 0")
     clips = args.clips
@@ -285,8 +301,12 @@ def bench(args) -> int:
 
     if args.seconds <= 0 or args.threads < 1:
         raise ValueError(f"--seconds {args.seconds} and --threads {args.threads}: expected > 0 and >= 1")
+    if not args.data:
+        RunPaths.for_scale("smoke").require_data()
     data_dir = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
     clip_files(data_dir)  # bad input fails before the first benchmark, not minutes into them
+    if args.policy and not Path(args.policy).exists():
+        raise MissingStep(f"no trained model at {shown(args.policy)}: train it with `make models SCALE=...`")
     if args.policy:
         resolve_checkpoint(args.policy)
     result = {

@@ -11,6 +11,16 @@ PARAMS = ROOT / "params"
 FIGURES = ROOT / "figures"
 
 
+class MissingStep(FileNotFoundError):
+    """What a verb or a notebook step reads was never made: one line that names the command that makes it."""
+
+
+def shown(path: str | os.PathLike) -> str:
+    """A path as a message shows it: relative to the project's root where it lies inside."""
+    path = Path(path).absolute()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def project_path(path: str | os.PathLike) -> Path:
     """A path that a params file gives: absolute, or relative to the project's root."""
     return ROOT / Path(path).expanduser()
@@ -63,6 +73,21 @@ class RunPaths:
     def notebooks(self) -> Path:
         """Executed notebooks (Make's targets)."""
         return self.root / "notebooks"
+
+    def make_command(self, target: str, elsewhere: str) -> str:
+        """How to make a step's output: the make target where the runs live in the project's runs/, else
+        `elsewhere` (a verb or a notebook, for runs kept in another directory)."""
+        if self.root.parent.absolute() == (ROOT / "runs").absolute():
+            paper_data = (target, self.scale) == ("data", "paper")
+            return f"`make {target} SCALE={self.scale}{' MOCAPACT=DIR' if paper_data else ''}`"
+        return elsewhere
+
+    def require_data(self) -> None:
+        """MissingStep unless the scale's data (Small and Large) was built or linked."""
+        missing = next((d for d in (self.data, self.dataset("small"), self.dataset("large")) if not d.exists()), None)
+        if missing is not None:
+            verb = f"`python -m hmg data --scale {self.scale} --runs {shown(self.root.parent)}`"
+            raise MissingStep(f"{shown(missing)} does not exist: build it with {self.make_command('data', verb)}")
 
     def made_from_data(self) -> tuple[Path, ...]:
         """What is trained or evaluated on the data: stale once the data is rebuilt."""

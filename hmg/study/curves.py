@@ -44,10 +44,10 @@ def evaluate_curves(study: Study, names=CURVE_MODELS, seeds=None, progress: bool
     cfg = study.params.rollout_config(episodes_per_clip=study.config.curve_prompts)
     clips, paths = study.clips(["val"]), study.paths
     jobs = [
-        (name, seed, step, checkpoint, study.run_dir(study.models[name], seed))
+        (name, seed, step, checkpoint, study.trained_run(name, seed))
         for name in names
         for seed in study.seeds_of(name, seeds)
-        for step, checkpoint in curve_points(study.run_dir(study.models[name], seed)).items()
+        for step, checkpoint in curve_points(study.trained_run(name, seed)).items()
     ]
     clock = None if progress else EvaluationClock(len(jobs), "closed-loop curves")
     plan, out = None, {}

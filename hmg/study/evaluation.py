@@ -20,7 +20,7 @@ from hmg.learn.checkpoint import model_from_checkpoint
 from hmg.mocapact.layout import CONTROL_TIMESTEP
 from hmg.sim.humanoid import Humanoid
 from hmg.study import plots
-from hmg.study.study import MAIN, MODELS, PRETRAIN, Study
+from hmg.study.study import MAIN, MODELS, Study
 from hmg.study.watch import EvaluationClock
 
 
@@ -32,9 +32,7 @@ def _evaluate(
     Saved records are reused while their protocol and the model's training record are unchanged. `context`:
     the models' history cut to their last observations (`cut_name`), the expert's records as they are."""
     paths = study.paths
-    jobs = [("expert", 0, None)] + [
-        (n, s, study.run_dir(study.models[n], s)) for n in names for s in study.seeds_of(n, seeds)
-    ]
+    jobs = [("expert", 0, None)] + [(n, s, study.trained_run(n, s)) for n in names for s in study.seeds_of(n, seeds)]
     out, plans = {}, {}  # the plan on MoCapAct data: one for the expert, one shared by every model
     clock = None if progress else EvaluationClock(len(jobs), f"evaluation ({condition})")
     for name, seed, model in jobs:
@@ -316,7 +314,7 @@ def stress_figures(study: Study, records: dict, names) -> dict[str, pd.DataFrame
 def prediction_scores_table(study: Study, records: dict) -> pd.DataFrame:
     """FID, ADE, FDE and DIV of the main models against the expert (Real) on the validation behaviours,
     with FID's features from the pretrained observation GPT (`prediction_scores_val.*`)."""
-    features = model_from_checkpoint(study.run_dir(PRETRAIN, 0))
+    features = model_from_checkpoint(study.trained_run("pretrain", 0))
     scores = metrics.prediction_scores(
         {n: pooled(records, n, "val") for n in MAIN}, pooled(records, "expert", "val"), features
     )

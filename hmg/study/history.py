@@ -84,7 +84,7 @@ def offline_errors(study: Study, name: str, seed: int, context: int | None = Non
     its own observation set; `context` cuts what each position sees to its last observations, as the
     rollout's cut does (None: the model's block size). Computed once per checkpoint (as it is on disk),
     context and window count."""
-    best = study.run_dir(study.models[name], seed) / "best.pt"
+    best = study.trained_run(name, seed) / "best.pt"
     key = (str(best), best.stat().st_mtime_ns, context, study.config.offline_windows)
     if key not in _OFFLINE:
         _OFFLINE[key] = _offline_errors(study, name, seed, context)

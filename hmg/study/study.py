@@ -20,7 +20,7 @@ from hmg.io import reclaim_temporaries
 from hmg.mocapact import h5
 from hmg.mocapact.dataset import clip_files, clip_frames, read_split
 from hmg.mocapact.layout import CONTEXT
-from hmg.paths import RunPaths
+from hmg.paths import MissingStep, RunPaths, shown
 from hmg.sim import collect
 
 
@@ -206,6 +206,34 @@ class Study:
         )
         return self.paths.models / name
 
+    def trained_run(self, name: str, seed: int) -> Path:
+        """The directory of a finished run of the named model (or of `pretrain`); MissingStep naming the step that
+        trains it where the run has no record."""
+        spec = PRETRAIN if name == "pretrain" else self.models[name]
+        run = self.run_dir(spec, seed)
+        if not (run / "record.json").is_file():
+            steps = {
+                "pretrain": "02_pretrain",
+                "models": "03_models",
+                "ablation": "04_dataset_size",
+                "history": "06_history",
+            }
+            target = (
+                "pretrain"
+                if name == "pretrain"
+                else "history"
+                if name in self.history_models
+                else "models"
+                if name in MODELS and name not in ("HMG-quarter", "HMG-half")
+                else "ablation"
+            )
+            notebook = f"notebooks/{steps[target]}.ipynb with runs={shown(self.paths.root.parent)}"
+            raise MissingStep(
+                f"no trained run of {name} (seed {seed}) at {shown(run)}: train it with "
+                f"{self.paths.make_command(target, notebook)}"
+            )
+        return run
+
     def train_config(self, spec: ModelSpec, seed: int, **extra) -> TrainConfig:
         """A model's training configuration: the scale's parameters, then the model's own, then `extra`
         (TrainConfig fields, e.g. a calibration point's lr)."""
@@ -222,6 +250,7 @@ class Study:
 
     def clips(self, splits) -> dict[str, int]:
         """Frame counts of the behaviours of `splits`."""
+        self.paths.require_data()
         data_dir = self.paths.dataset("large")
         return clip_frames(data_dir, [c for split in splits for c in read_split(data_dir, split)])
 

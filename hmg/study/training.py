@@ -31,6 +31,7 @@ def train_model(study: Study, spec: ModelSpec, seed: int = 0, progress: bool = T
 
 def train_pretraining(study: Study, seeds=None, progress: bool = True) -> list[dict]:
     """The pretraining runs (`study.pretrain_seeds`, or `seeds`), `study.jobs` at a time."""
+    study.paths.require_data()
     seeds = study.pretraining_seeds() if seeds is None else tuple(seeds)
     runs = [(PRETRAIN, s) for s in seeds]
     return _train_runs(study, runs, progress, "pretraining runs")
@@ -40,6 +41,7 @@ def train_models(study: Study, names, seeds=None, progress: bool = True) -> list
     """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (first the
     pretraining runs that the fine-tuned models start from, and the labelled set that the rival trains on).
     Finished runs are only read."""
+    study.paths.require_data()
     jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
     pretraining = study.pretraining_runs(names, seeds)
     if pretraining:
@@ -81,7 +83,7 @@ def models_table(study: Study, names, seeds=None, table_name: str = "models") ->
     rows, runs = [], {}
     pretraining = [("pretrain", PRETRAIN, s) for s in study.pretraining_seeds()]
     for name, spec, seed in [*pretraining, *((n, study.models[n], s) for n in names for s in study.seeds_of(n, seeds))]:
-        d = study.run_dir(spec, seed)
+        d = study.trained_run(name, seed)
         runs[d.name] = d
         config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
         train_config, windows = config["train"], config["train_windows"]
