@@ -29,6 +29,7 @@ RANK = {
     "hmg.evaluate": 4,
     "hmg.study": 5,
     "hmg.bench": 6,
+    "hmg.cli": 7,
     "hmg.__main__": 7,
 }
 SIBLINGS = {frozenset({"hmg.sim", "hmg.learn"})}

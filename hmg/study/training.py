@@ -41,8 +41,8 @@ def train_models(study: Study, names, seeds=None, progress: bool = True) -> list
     """Every (model, seed) run of `names`, `study.jobs` at a time in separate processes (first the
     pretraining runs that the fine-tuned models start from, and the labelled set that the rival trains on).
     Finished runs are only read."""
+    jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]  # bad seeds are named before missing data
     study.paths.require_data()
-    jobs = [(n, s) for n in names for s in study.seeds_of(n, seeds)]
     pretraining = study.pretraining_runs(names, seeds)
     if pretraining:
         _train_runs(study, pretraining, progress, "pretraining runs")
