@@ -67,7 +67,8 @@ endif
 
 # The study, notebook by notebook (papermill, headless). Each executed notebook is a file target under
 # runs/<scale>/notebooks/; its steps reuse what earlier runs left (finished training runs, saved
-# evaluation records), so a second `make figures` reruns nothing.
+# evaluation records), so a second `make figures` reruns nothing. A copy to read goes beside the figures
+# (figures/notebooks/ for the default scale, committed: `python -m hmg publish`).
 NB_DIR    := $(RUNS)/notebooks
 NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_history 07_metrics 08_qualitative
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
@@ -79,6 +80,7 @@ $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
 	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@ \
 	    || { rm -f $(@D)/.$*.tmp.ipynb; exit 1; }
+	$(PY) -m hmg publish $@ --scale $(SCALE)
 $(NB_DIR)/01_data.ipynb: $(RUNS)/data/.done
 $(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb
 $(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb
@@ -120,9 +122,10 @@ verify: $(ENV)
 divergence: $(RUNS)/data/.done
 	$(PY) -m hmg divergence --scale $(SCALE)
 
-# JupyterLab on the notebooks (the same kernel and package).
+# JupyterLab on the project (the same kernel and package): the templates in notebooks/, the committed default
+# study as it ran in figures/notebooks/.
 lab: $(ENV)
-	$(PY) -m jupyter lab notebooks/ $(if $(filter 0,$(shell id -u)),--allow-root)
+	$(PY) -m jupyter lab --notebook-dir=. $(if $(filter 0,$(shell id -u)),--allow-root)
 
 # Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading,
 # training throughput, and batched motion completion with the scale's MoCapAct-Large model.

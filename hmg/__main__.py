@@ -21,6 +21,7 @@ VERBS = (
     evaluate.add_evaluate,
     study.add_calibrate,
     study.add_verify,
+    study.add_publish,
     bench.add_divergence,
     learn.add_model,
     bench.add_bench,

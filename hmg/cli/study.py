@@ -1,4 +1,5 @@
-"""The study's verbs: the recipe sweep and a rerun's check against the committed figures."""
+"""The study's verbs: the recipe sweep, a rerun's check against the committed figures, and the executed notebooks
+copied beside the figures."""
 
 from __future__ import annotations
 
@@ -54,3 +55,24 @@ def add_verify(verb) -> None:
         help="a directory of figures, or git:REV for the figures committed at REV (default for the default scale: "
         "git:HEAD)",
     )
+
+
+def publish(args) -> int:
+    from hmg.study.publish import publish_notebook  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    figures = RunPaths.for_scale(params.scale, args.runs).figures
+    for notebook in args.notebooks:
+        print(publish_notebook(notebook, figures))
+    return 0
+
+
+def add_publish(verb) -> None:
+    """`publish` and its options."""
+    p = verb(
+        publish,
+        "copy executed notebooks into the scale's figures/notebooks/ with their paths made relative, to read in "
+        "JupyterLab (make figures does it)",
+    )
+    p.add_argument("notebooks", nargs="+", metavar="NOTEBOOK", help="executed notebooks (runs/<scale>/notebooks/)")
+    common(p, quiet=False)

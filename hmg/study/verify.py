@@ -21,6 +21,8 @@ import pandas as pd
 from hmg.paths import ROOT
 
 INTERVAL = re.compile(r"^\[\s*([^,\]]+),\s*([^,\]]+)\]$")
+# The executed notebooks record how a run went (its status lines, its warnings), not what it found: not compared.
+EXECUTED = "notebooks/"
 CLAIM_KEY = ("claim", "protocol", "split")
 
 
@@ -40,6 +42,7 @@ class Reference:
             self._names = sorted(
                 p.relative_to(self.directory).as_posix() for p in self.directory.rglob("*") if p.is_file()
             )
+        self._names = [n for n in self._names if not n.startswith(EXECUTED)]
         if not self._names:
             raise FileNotFoundError(f"--reference {spec}: holds no figures")
 
@@ -83,6 +86,7 @@ def verify(figures: str | Path, reference: Reference) -> Verification:
     if not figures.is_dir():
         raise FileNotFoundError(f"{figures}: no figures to verify, expected a directory the study wrote (make figures)")
     ours = {p.relative_to(figures).as_posix() for p in figures.rglob("*") if p.is_file()}
+    ours = {n for n in ours if not n.startswith(EXECUTED)}
     v = Verification(reference.spec)
     v.extra = sorted(ours - set(reference.names()))
     theirs = {}  # each reference file read once (from git: one process each)

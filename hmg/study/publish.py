@@ -1,0 +1,53 @@
+"""The executed study, to read: an executed notebook copied beside the figures it made (`<figures>/notebooks/`),
+its outputs as they ran, with every path under the project's root made relative to where the copy lies, so that
+its figure links open in JupyterLab from a fresh clone; papermill's timings are left out, since they say when
+and how fast it ran, not what it found."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from hmg.io import write_text
+from hmg.paths import ROOT, shown
+
+TIMINGS = ("start_time", "end_time", "duration")
+
+
+def _relative(text: str, out_dir: Path) -> str:
+    """`text` with the project's absolute root replaced by its path relative to `out_dir`."""
+    root = os.path.relpath(ROOT, out_dir)
+    return text.replace(f"{ROOT}/", f"{root}/").replace(str(ROOT), root)
+
+
+def _outputs(cell: dict, out_dir: Path) -> None:
+    for output in cell.get("outputs", []):
+        if "text" in output:
+            output["text"] = _relative("".join(output["text"]), out_dir)
+        for mime, value in output.get("data", {}).items():
+            if mime.startswith("text/") or mime.endswith("json"):
+                output["data"][mime] = _relative("".join(value) if isinstance(value, list) else str(value), out_dir)
+
+
+def publish_notebook(executed: str | os.PathLike, figures: str | os.PathLike) -> Path:
+    """Copy an executed notebook into `<figures>/notebooks/` (written whole, then renamed); returns its path."""
+    executed, out_dir = Path(executed), Path(figures) / "notebooks"
+    try:
+        nb = json.loads(executed.read_text())
+        cells = nb["cells"]
+    except (OSError, ValueError, KeyError) as e:
+        raise FileNotFoundError(
+            f"{shown(executed)}: not an executed notebook ({type(e).__name__}: {e}); make figures writes them"
+        ) from None
+    if not any(c.get("outputs") for c in cells):
+        raise ValueError(f"{shown(executed)}: a notebook without outputs, expected one that papermill executed")
+    for cell in cells:
+        for key in TIMINGS:
+            cell.get("metadata", {}).get("papermill", {}).pop(key, None)
+        _outputs(cell, out_dir)
+    papermill = nb.get("metadata", {}).get("papermill", {})
+    for key in (*TIMINGS, "input_path", "output_path"):
+        papermill.pop(key, None)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return write_text(out_dir / executed.name, json.dumps(nb, indent=1, ensure_ascii=False) + "\n")

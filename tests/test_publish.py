@@ -1,0 +1,67 @@
+"""The executed study, to read: executed notebooks copied beside their figures with relative paths
+(`python -m hmg publish`)."""
+
+import json
+from pathlib import Path
+
+from hmg.__main__ import main
+from hmg.study.publish import publish_notebook
+
+
+def executed(root: Path) -> Path:
+    """A notebook as papermill leaves it, run in a checkout at `root`."""
+    nb = {
+        "cells": [
+            {"cell_type": "markdown", "metadata": {}, "source": ["# a step"]},
+            {
+                "cell_type": "code",
+                "metadata": {
+                    "papermill": {"start_time": "2026-12-22T12:00:00", "duration": 3.5, "status": "completed"}
+                },
+                "execution_count": 1,
+                "source": ["display(Markdown(...))"],
+                "outputs": [
+                    {"output_type": "stream", "name": "stderr", "text": [f"[12:00] training {root}/runs/x\n"]},
+                    {
+                        "output_type": "display_data",
+                        "metadata": {},
+                        "data": {"text/markdown": f"![c]({root}/figures/curves.png)", "text/plain": "<Markdown>"},
+                    },
+                ],
+            },
+        ],
+        "metadata": {"papermill": {"duration": 9.0, "input_path": "notebooks/x.ipynb", "parameters": {"scale": "s"}}},
+        "nbformat": 4,
+        "nbformat_minor": 5,
+    }
+    path = root / "runs" / "s" / "notebooks" / "03_models.ipynb"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(nb))
+    return path
+
+
+def test_a_published_notebook_links_its_figures_relatively_and_drops_timings(tmp_path, monkeypatch):
+    monkeypatch.setattr("hmg.study.publish.ROOT", tmp_path)  # a checkout at tmp_path
+    out = publish_notebook(executed(tmp_path), tmp_path / "figures")
+    assert out == tmp_path / "figures" / "notebooks" / "03_models.ipynb"
+    text = out.read_text()
+    assert str(tmp_path) not in text and "start_time" not in text and "input_path" not in text
+    nb = json.loads(text)
+    outputs = nb["cells"][1]["outputs"]
+    assert outputs[0]["text"] == "[12:00] training ../../runs/x\n"
+    assert outputs[1]["data"]["text/markdown"] == "![c](../../figures/curves.png)"  # from figures/notebooks/
+    assert nb["metadata"]["papermill"]["parameters"] == {"scale": "s"}
+    assert nb["cells"][1]["metadata"]["papermill"] == {"status": "completed"}
+
+
+def test_publish_refuses_what_is_not_an_executed_notebook(tmp_path, capsys):
+    template = tmp_path / "t.ipynb"
+    template.write_text(json.dumps({"cells": [{"cell_type": "code", "outputs": [], "source": []}], "metadata": {}}))
+    assert main(["publish", str(template), "--scale", "smoke", "--runs", str(tmp_path)]) == 2
+    assert "a notebook without outputs, expected one that papermill executed" in capsys.readouterr().err
+    (tmp_path / "bad.ipynb").write_text("{")
+    assert main(["publish", str(tmp_path / "bad.ipynb"), "--scale", "smoke", "--runs", str(tmp_path)]) == 2
+    assert "not an executed notebook" in capsys.readouterr().err
+    assert not (tmp_path / "smoke" / "figures" / "notebooks").exists() or not any(
+        (tmp_path / "smoke" / "figures" / "notebooks").iterdir()
+    )
