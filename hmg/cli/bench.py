@@ -62,7 +62,9 @@ def bench(args) -> int:
     data_dir = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
     clip_files(data_dir)  # bad input fails before the first benchmark, not minutes into them
     if args.policy and not Path(args.policy).exists():
-        raise MissingStep(f"no trained model at {shown(args.policy)}: train it with `make models SCALE=...`")
+        raise MissingStep(
+            f"{shown(args.policy)}: no such checkpoint, no trained model there: train it with `make models SCALE=...`"
+        )
     if args.policy:
         resolve_checkpoint(args.policy)
     result = {

@@ -32,7 +32,8 @@ def evaluate(args) -> int:
     if args.model and not Path(args.model).exists():
         models = f"`python -m hmg train REGIME --scale {params.scale}`"
         raise MissingStep(
-            f"no trained model at {shown(args.model)}: train it with {paths.make_command('models', models)}"
+            f"{shown(args.model)}: no such checkpoint, no trained model there: train it with "
+            f"{paths.make_command('models', models)}"
         )
     data_dir = paths.dataset("large")
     names = read_split(data_dir, args.split)
