@@ -59,7 +59,9 @@ def test_the_projects_runs_are_told_the_make_target(capsys, monkeypatch, tmp_pat
         capsys,
         ["train", "finetune", "--init", str(tmp_path / "runs/p"), "--scale", "smoke", "--runs", str(tmp_path / "runs")],
     )
-    assert err == "error: no pretraining run at runs/p: train one with `make pretrain SCALE=smoke`"
+    assert (
+        err == "error: runs/p: no such checkpoint, no pretraining run there: train one with `make pretrain SCALE=smoke`"
+    )
 
 
 def test_notebook_steps_name_the_step_that_makes_their_input(tiny_runs, tmp_path):

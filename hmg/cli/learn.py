@@ -23,7 +23,8 @@ def train(args) -> int:
     if cfg.init and not Path(cfg.init).exists():
         pretrain = f"`python -m hmg train pretrain --scale {params.scale}`"
         raise MissingStep(
-            f"no pretraining run at {shown(cfg.init)}: train one with {paths.make_command('pretrain', pretrain)}"
+            f"{shown(cfg.init)}: no such checkpoint, no pretraining run there: train one with "
+            f"{paths.make_command('pretrain', pretrain)}"
         )
     out = Path(args.out) if args.out else paths.models / cfg.name
     record = train_run(cfg, out, paths, progress=not args.quiet)
