@@ -352,9 +352,9 @@ def _share_figure(table: pd.DataFrame):
         if not (np.isnan(lo) or np.isnan(hi)):
             ax.hlines(yi, max(lo, edge[0]), min(hi, edge[1]), color="C0", ls="-" if bounded else ":")
         ax.plot(s, yi, "o", color="C0")
-    for v, label in ((0, "Small"), (1, "Large")):
+    for v, label, side in ((0, "Small ", "right"), (1, " Large", "left")):  # apart however wide the axis
         ax.axvline(v, color="grey", ls="--", lw=1)
-        ax.annotate(label, (v, 1.0), xycoords=("data", "axes fraction"), ha="center", va="bottom", fontsize=8)
+        ax.annotate(label, (v, 1.0), xycoords=("data", "axes fraction"), ha=side, va="bottom", fontsize=8)
     ax.set_xlim(edge)
     ax.set_yticks(y, [f"{m} ({v})" for m, v in zip(table["model"], table["verdict"])])
     ax.set_xlabel("share of MoCapAct-Large's lead over MoCapAct-Small\n(95 % interval over runs)")
