@@ -74,8 +74,10 @@ NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_hist
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
 NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
-# The notebooks run on every module but the benchmarks, the recipe sweep and the rerun check.
-NB_SRC    := $(filter-out hmg/bench/% hmg/study/calibrate.py hmg/study/verify.py,$(wildcard hmg/*.py hmg/*/*.py))
+# The notebooks run on every module but the command line, the benchmarks, the recipe sweep, the rerun check and
+# the publishing of executed notebooks.
+NB_SRC    := $(filter-out hmg/__main__.py hmg/cli/% hmg/bench/% hmg/study/calibrate.py hmg/study/verify.py \
+                          hmg/study/publish.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
 	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@ \

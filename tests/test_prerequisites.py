@@ -53,7 +53,7 @@ def test_the_projects_runs_are_told_the_make_target(capsys, monkeypatch, tmp_pat
             str(tmp_path / "runs"),
         ],
     )
-    train = "train it with `make models SCALE=smoke`"
+    train = "train one with `make models SCALE=smoke`"
     assert err == f"error: runs/smoke/models/x: no such checkpoint, no trained model there: {train}"
     err = answer(
         capsys,

@@ -5,9 +5,10 @@ and exit status 2."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from hmg.io import reclaim_temporaries
-from hmg.paths import RunPaths
+from hmg.paths import MissingStep, RunPaths, shown
 
 BAD_INPUT = 2
 
@@ -46,3 +47,9 @@ def overrides(args: argparse.Namespace, fields: list[str]) -> tuple[str, dict]:
     given = {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
     options = ", ".join(f"--{f.replace('_', '-')}" for f in given)
     return (f" with the command line's {options}" if given else ""), given
+
+
+def require_checkpoint(path: str | None, what: str, command: str) -> None:
+    """MissingStep where a checkpoint that a verb was given does not exist, naming the command that makes one."""
+    if path and not Path(path).exists():
+        raise MissingStep(f"{shown(path)}: no such checkpoint, no {what} there: train one with {command}")

@@ -6,9 +6,9 @@ import json
 import os
 from pathlib import Path
 
-from hmg.cli import common
+from hmg.cli import common, require_checkpoint
 from hmg.config import load_params
-from hmg.paths import MissingStep, RunPaths, shown
+from hmg.paths import RunPaths
 
 
 def divergence(args) -> int:
@@ -61,10 +61,7 @@ def bench(args) -> int:
         RunPaths.for_scale("smoke").require_data()
     data_dir = Path(args.data) if args.data else RunPaths.for_scale("smoke").dataset("large")
     clip_files(data_dir)  # bad input fails before the first benchmark, not minutes into them
-    if args.policy and not Path(args.policy).exists():
-        raise MissingStep(
-            f"{shown(args.policy)}: no such checkpoint, no trained model there: train it with `make models SCALE=...`"
-        )
+    require_checkpoint(args.policy, "trained model", "`make models SCALE=<its scale>`")
     if args.policy:
         resolve_checkpoint(args.policy)
     result = {

@@ -7,9 +7,8 @@ import json
 import re
 from pathlib import Path
 
-from hmg.cli import common, overrides, runs
+from hmg.cli import common, overrides, require_checkpoint, runs
 from hmg.config import RolloutConfig, add_arguments, load_params
-from hmg.paths import MissingStep, shown
 
 
 def evaluate(args) -> int:
@@ -29,12 +28,8 @@ def evaluate(args) -> int:
         )
     paths = runs(params, args)
     paths.require_data()
-    if args.model and not Path(args.model).exists():
-        models = f"`python -m hmg train REGIME --scale {params.scale}`"
-        raise MissingStep(
-            f"{shown(args.model)}: no such checkpoint, no trained model there: train it with "
-            f"{paths.make_command('models', models)}"
-        )
+    verb = f"`python -m hmg train REGIME --scale {params.scale}`"
+    require_checkpoint(args.model, "trained model", paths.make_command("models", verb))
     data_dir = paths.dataset("large")
     names = read_split(data_dir, args.split)
     run, training_seed = "expert", None

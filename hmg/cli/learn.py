@@ -6,9 +6,8 @@ import json
 import os
 from pathlib import Path
 
-from hmg.cli import common, overrides, runs
+from hmg.cli import common, overrides, require_checkpoint, runs
 from hmg.config import REGIMES, TrainConfig, add_arguments, load_params
-from hmg.paths import MissingStep, shown
 
 
 def train(args) -> int:
@@ -20,12 +19,8 @@ def train(args) -> int:
     paths = runs(params, args)
     if cfg.data in ("small", "large"):
         paths.require_data()
-    if cfg.init and not Path(cfg.init).exists():
-        pretrain = f"`python -m hmg train pretrain --scale {params.scale}`"
-        raise MissingStep(
-            f"{shown(cfg.init)}: no such checkpoint, no pretraining run there: train one with "
-            f"{paths.make_command('pretrain', pretrain)}"
-        )
+    verb = f"`python -m hmg train pretrain --scale {params.scale}`"
+    require_checkpoint(cfg.init, "pretraining run", paths.make_command("pretrain", verb))
     out = Path(args.out) if args.out else paths.models / cfg.name
     record = train_run(cfg, out, paths, progress=not args.quiet)
     if int(os.environ.get("RANK", 0)) == 0:
