@@ -217,7 +217,7 @@ def _make_rule(target: str) -> set[str]:
 
 
 def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
-    """The notebook rule's prerequisites: the study's modules, not the benchmarks or the recipe sweep."""
+    """The notebook rule's prerequisites: the study's modules, not the command line, the benchmarks or the sweep."""
     needs = _make_rule("runs/default/notebooks/%.ipynb")
     assert {
         "notebooks/%.ipynb",
@@ -228,7 +228,9 @@ def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
         "hmg/sim/collect.py",
         "hmg/config.py",
     } <= needs
-    assert not {n for n in needs if n.startswith("hmg/bench/")} | (needs & {"hmg/study/calibrate.py"})
+    assert not {n for n in needs if n.startswith(("hmg/bench/", "hmg/cli/"))} | (
+        needs & {"hmg/study/calibrate.py", "hmg/__main__.py", "hmg/study/publish.py"}
+    )  # the command line, the benchmarks, the sweep and the publishing step never run in a notebook
 
 
 def test_make_rebuilds_the_data_for_exactly_the_code_it_fingerprints():
