@@ -25,7 +25,10 @@ def executed(root: Path) -> Path:
                     {
                         "output_type": "display_data",
                         "metadata": {},
-                        "data": {"text/markdown": f"![c]({root}/figures/curves.png)", "text/plain": "<Markdown>"},
+                        "data": {
+                            "text/markdown": f"![c]({root}/figures/curves.png) ![r](curves.png) [w](https://x.org)",
+                            "text/plain": "<Markdown>",
+                        },
                     },
                 ],
             },
@@ -36,6 +39,8 @@ def executed(root: Path) -> Path:
     }
     path = root / "runs" / "s" / "notebooks" / "03_models.ipynb"
     path.parent.mkdir(parents=True)
+    (root / "figures").mkdir()
+    (root / "figures" / "curves.png").write_bytes(b"")
     path.write_text(json.dumps(nb))
     return path
 
@@ -49,7 +54,10 @@ def test_a_published_notebook_links_its_figures_relatively_and_drops_timings(tmp
     nb = json.loads(text)
     outputs = nb["cells"][1]["outputs"]
     assert outputs[0]["text"] == "[12:00] training ../../runs/x\n"
-    assert outputs[1]["data"]["text/markdown"] == "![c](../../figures/curves.png)"  # from figures/notebooks/
+    # from figures/notebooks/: the absolute link, and the report's link relative to the figures
+    assert (
+        outputs[1]["data"]["text/markdown"] == "![c](../../figures/curves.png) ![r](../curves.png) [w](https://x.org)"
+    )
     assert nb["metadata"]["papermill"]["parameters"] == {"scale": "s"}
     assert nb["cells"][1]["metadata"]["papermill"] == {"status": "completed"}
 

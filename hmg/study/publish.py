@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 from hmg.io import write_text
 from hmg.paths import ROOT, shown
 
 TIMINGS = ("start_time", "end_time", "duration")
+# A Markdown image or link with a relative target (no scheme, not absolute): REPORT.md's, relative to the figures.
+RELATIVE_LINK = re.compile(r"(\]\()(?![a-z][a-z0-9+.-]*:|/|#)([^)\s]+)\)")
 
 
 def _relative(text: str, out_dir: Path) -> str:
@@ -21,13 +24,26 @@ def _relative(text: str, out_dir: Path) -> str:
     return text.replace(f"{ROOT}/", f"{root}/").replace(str(ROOT), root)
 
 
-def _outputs(cell: dict, out_dir: Path) -> None:
+def _from_figures(markdown: str, figures: Path, out_dir: Path) -> str:
+    """Links relative to the figures directory (the report's, shown in a notebook) made relative to `out_dir`."""
+
+    def move(m: re.Match) -> str:
+        target = m.group(2)
+        if (figures / target).exists() and not (out_dir / target).exists():
+            target = os.path.relpath(figures / target, out_dir)
+        return f"{m.group(1)}{target})"
+
+    return RELATIVE_LINK.sub(move, markdown)
+
+
+def _outputs(cell: dict, figures: Path, out_dir: Path) -> None:
     for output in cell.get("outputs", []):
         if "text" in output:
             output["text"] = _relative("".join(output["text"]), out_dir)
         for mime, value in output.get("data", {}).items():
             if mime.startswith("text/") or mime.endswith("json"):
-                output["data"][mime] = _relative("".join(value) if isinstance(value, list) else str(value), out_dir)
+                text = _relative("".join(value) if isinstance(value, list) else str(value), out_dir)
+                output["data"][mime] = _from_figures(text, figures, out_dir) if mime == "text/markdown" else text
 
 
 def publish_notebook(executed: str | os.PathLike, figures: str | os.PathLike) -> Path:
@@ -45,7 +61,7 @@ def publish_notebook(executed: str | os.PathLike, figures: str | os.PathLike) ->
     for cell in cells:
         for key in TIMINGS:
             cell.get("metadata", {}).get("papermill", {}).pop(key, None)
-        _outputs(cell, out_dir)
+        _outputs(cell, Path(figures), out_dir)
     papermill = nb.get("metadata", {}).get("papermill", {})
     for key in (*TIMINGS, "input_path", "output_path"):
         papermill.pop(key, None)
