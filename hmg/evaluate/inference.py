@@ -17,6 +17,7 @@ mean episodes, not on pooled episodes, since most of the variance lies between r
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import dataclass
 from math import comb
@@ -147,11 +148,16 @@ def detectable(n_a: int, n_b: int, spread: float, power: float = POWER, alpha: f
     inf where the run counts cannot reject."""
     if not testable(n_a, n_b, alpha) or not np.isfinite(spread):
         return np.inf
-    if spread == 0:
-        return 0.0
+    return 0.0 if spread == 0 else float(_detectable_in_spreads(n_a, n_b, power, alpha, seed) * spread)
+
+
+@functools.lru_cache
+def _detectable_in_spreads(n_a: int, n_b: int, power: float, alpha: float, seed: int) -> float:
+    """`detectable` in units of the between-run spread: the test is scale-free, so one simulation serves every
+    claim with the same run counts."""
     rng = np.random.default_rng(seed)
     z_a, z_b = rng.standard_normal((SIMULATED_STUDIES, n_a)), rng.standard_normal((SIMULATED_STUDIES, n_b))
-    hit = lambda delta: np.mean(run_test(delta + z_a, z_b) < alpha) >= power  # noqa: E731 (in units of spread)
+    hit = lambda delta: np.mean(run_test(delta + z_a, z_b) < alpha) >= power  # noqa: E731
     high = 1.0
     while not hit(high):
         high *= 2
@@ -161,7 +167,7 @@ def detectable(n_a: int, n_b: int, spread: float, power: float = POWER, alpha: f
     for _ in range(12):
         mid = (low + high) / 2
         low, high = (low, mid) if hit(mid) else (mid, high)
-    return float(high * spread)
+    return high
 
 
 def pooled_spread(a, b) -> float:
