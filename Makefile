@@ -8,7 +8,7 @@ PY       := .venv/bin/python
 RUNS     := runs/$(SCALE)
 ENV      := .venv/.installed
 # What the data depends on: the code that hmg.sim.collect fingerprints (GENERATING_CODE) and the params.
-DATA_SRC := hmg/config.py hmg/mocapact/dataset.py hmg/mocapact/h5.py hmg/mocapact/layout.py $(wildcard hmg/sim/*.py)
+DATA_SRC := hmg/config/data.py hmg/mocapact/dataset.py hmg/mocapact/h5.py hmg/mocapact/layout.py $(wildcard hmg/sim/*.py)
 ifeq ($(wildcard params/$(SCALE).yaml),)
 $(error SCALE=$(SCALE): no params/$(SCALE).yaml, expected one of $(basename $(notdir $(wildcard params/*.yaml))))
 endif

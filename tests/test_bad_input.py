@@ -228,7 +228,7 @@ def test_what_scale_means(tmp_path, capsys, monkeypatch):
     refused(capsys, ["data", "--scale", str(tmp_path / "none.yaml")], str(tmp_path / "none.yaml"), "no such")
     # A scale's own file carries its name: `--scale x` never writes to runs/<another scale>.
     (tmp_path / "mini.yaml").write_text(yaml.safe_dump({**SMOKE, "scale": "smoke"}))
-    monkeypatch.setattr("hmg.config.PARAMS", tmp_path)
+    monkeypatch.setattr("hmg.config.params.PARAMS", tmp_path)
     refused(capsys, ["data", "--scale", "mini"], "mini.yaml: scale: 'smoke', expected 'mini'")
 
 

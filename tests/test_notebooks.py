@@ -226,7 +226,7 @@ def test_make_reruns_a_notebook_for_the_modules_it_runs_on_only():
         "hmg/study/evaluation.py",
         "hmg/evaluate/rollout.py",
         "hmg/sim/collect.py",
-        "hmg/config.py",
+        "hmg/config/params.py",
     } <= needs
     assert not {n for n in needs if n.startswith(("hmg/bench/", "hmg/cli/"))} | (
         needs & {"hmg/study/calibrate.py", "hmg/__main__.py", "hmg/study/publish.py"}

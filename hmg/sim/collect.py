@@ -15,7 +15,6 @@ so a killed collection resumes where it stopped; every file is written under a t
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import logging
 import multiprocessing as mp
@@ -33,7 +32,7 @@ import mujoco
 import numpy as np
 from tqdm.auto import tqdm
 
-from hmg.config import IN_PLACE_FAMILIES, LOCOMOTION_FAMILIES, DataConfig
+from hmg.config import DataConfig
 from hmg.io import atomic_path, write_json, write_text
 from hmg.mocapact.dataset import clip_files
 from hmg.mocapact.h5 import write_clip_file, write_dataset_metrics
@@ -53,10 +52,10 @@ RSI_MIN_STEPS = 30
 MAX_RESAMPLES = 4
 SETS = ("small", "large")
 # What the data depends on besides its parameters: the code of these packages and modules (the
-# Makefile's data target lists the same; of hmg/config.py the fingerprint reads the data section alone, and the
-# window cache that training reads is not the data's).
+# Makefile's data target lists the same; of the configuration the data section alone, and the window cache that
+# training reads is not the data's).
 GENERATING_CODE = (
-    "hmg/config.py",
+    "hmg/config/data.py",
     "hmg/mocapact/dataset.py",
     "hmg/mocapact/h5.py",
     "hmg/mocapact/layout.py",
@@ -229,16 +228,8 @@ def fingerprint(cfg: DataConfig) -> str:
     h = hashlib.sha1(json.dumps([settings, mujoco.__version__], sort_keys=True).encode())
     for path in generating_files():
         h.update(path.relative_to(ROOT).as_posix().encode())
-        h.update(_data_part(path))
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
-
-
-def _data_part(path: Path) -> bytes:
-    """What of a source file the data depends on: of hmg/config.py only the data section's class and the
-    family names (a training or study setting changed there leaves the data alone), else all of it."""
-    if path != ROOT / "hmg" / "config.py":
-        return path.read_bytes()
-    return "\n".join([inspect.getsource(DataConfig), repr((IN_PLACE_FAMILIES, LOCOMOTION_FAMILIES))]).encode()
 
 
 def generating_files() -> list[Path]:

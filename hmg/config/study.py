@@ -1,0 +1,188 @@
+"""The evaluation's and the study's sections (rollout, study, calibration)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from hmg.config.checks import at_least, check_section, distinct, positive, require
+from hmg.config.train import TrainConfig
+from hmg.mocapact.layout import CONTEXT
+from hmg.mocapact.observations import OBSERVATION_SETS
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Motion completion (`params/<scale>.yaml` rollout, then the command line)."""
+
+    episodes_per_clip: int = 4
+    """Episodes (prompt start frames) per behaviour."""
+    prompt_steps: int = CONTEXT
+    """Control steps that the expert drives before the policy takes over."""
+    max_steps: int = 500
+    """Episode cap in control steps, prompt included (500 = 15 s)."""
+    start: str = "random"
+    """random (a frame drawn in the clip, MoCapAct's --noalways_init_at_clip_start) or clip_start."""
+    dropout: bool = False
+    """Dropout on at evaluation (MoCapAct's --nodeterministic)."""
+    batch_size: int = 16
+    """Episodes stepped in lock-step by one process."""
+    noise: float = 0.0
+    """Std of the Gaussian noise added to every executed action after the prompt (then clipped)."""
+    push: float = 0.0
+    """Impulse in N·s on the pelvis, horizontal, spread over the first policy step."""
+    seed: int = 0
+    """Start frames, pushes and noise are drawn from (seed, clip, episode)."""
+    workers: int = 2
+    """Processes over batches of episodes; results do not depend on it."""
+
+    def __post_init__(self):
+        require(
+            *at_least(self, 1, "episodes_per_clip", "batch_size", "workers"),
+            *at_least(self, 0, "noise", "push", "seed"),
+            (
+                0 < self.prompt_steps < self.max_steps,
+                f"prompt_steps, max_steps: {self.prompt_steps}, {self.max_steps}, "
+                "expected 0 < prompt_steps < max_steps",
+            ),
+            (self.start in ("random", "clip_start"), f"start: {self.start!r}, expected random or clip_start"),
+        )
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """`params/<scale>.yaml` study: seeds, training parallelism, and the evaluation protocols."""
+
+    seeds: tuple[int, ...] = (0,)
+    """Training seeds of HMG and MoCapAct-Small (the two sides of the data-efficiency claim)."""
+    large_seeds: tuple[int, ...] = ()
+    """Training seeds of MoCapAct-Large and of IDM-Large, the GPT on Large's pseudo-labels (empty: `seeds`)."""
+    pretrain_seeds: tuple[int, ...] = (0,)
+    """Pretraining runs; fine-tuning seed s starts from pretrain_seeds[s mod their number], so that HMG's
+    interval holds the pretraining's own variance."""
+    ablation_seeds: tuple[int, ...] = (0,)
+    """Training seeds of every other model: HMG on 1/4 and 1/2 of Small, the memoryless baseline and the
+    other sizes of the scaling curve."""
+    jobs: int = 1
+    """Training runs at once, each with train.threads torch threads."""
+    train_prompts: int = 2
+    """The paper's protocol: episodes per training behaviour and model (prompt start frames)."""
+    val_prompts: int = 2
+    """... per validation behaviour and model."""
+    pushes: tuple[float, ...] = ()
+    """Stress protocol: pelvis impulses (N·s) at the prompt's end; empty: no push protocol."""
+    push_seconds: float = 3.0
+    """Survival is counted this long after the push."""
+    long_seconds: float = 0.0
+    """Stress protocol: a long horizon (s, prompt included) with execution noise; 0: none."""
+    long_noise: float = 0.1
+    """Std of the execution noise of the long-horizon condition."""
+    long_splits: tuple[str, ...] = ("val",)
+    """Behaviours of the long-horizon condition (its episodes are long: validation behaviours only by default)."""
+    curve_prompts: int = 2
+    """Closed-loop learning curves: episodes per validation behaviour at each checkpoint of a run."""
+    stress_prompts: int = 1
+    """Episodes per behaviour in the stress protocols (the pushes: every behaviour)."""
+    continuation_seconds: float = 3.0
+    """The continuation metric: joint error to the reference over this long after the prompt."""
+    gain_windows: int = 256
+    """Validation windows of the feedback gains (‖∂a/∂o‖; one backward pass per action dimension), and of the
+    history study's gradient shares."""
+    offline_windows: int = 2048
+    """Validation windows of the history study's offline errors (the same for every model of a set)."""
+    scaling_rollouts: tuple[float, ...] = ()
+    """The data-scaling curve: rollouts per snippet (start- and random-start ones together) of each
+    from-scratch size, nested subsets of Large (Small and Large among them); empty: no curve."""
+    finetune_rollouts: tuple[float, ...] = ()
+    """... of each size fine-tuned from the one pretraining run (HMG on Small and on its shares)."""
+    context_lengths: tuple[int, ...] = ()
+    """The context-length curve: contexts of the GPT trained on Large (32 is MoCapAct-Large, 1 the memoryless
+    GPT; the others are trained as `Context-<k>`); empty: no curve."""
+    context_seeds: tuple[int, ...] = ()
+    """Training seeds of the curve's other contexts (empty: ablation_seeds)."""
+    context_cuts: tuple[int, ...] = ()
+    """MoCapAct-Large evaluated with its context cut to its last k observations, without training."""
+    reduced_observations: str | None = None
+    """The partial-observability ablation: an observation set (hmg.mocapact.observations, e.g. no_activation)
+    on which MoCapAct-Large, the memoryless GPT and HMG (pretraining included) are trained again; null: none."""
+    history_dropout: float = 0.0
+    """The remedy against copying the past: MoCapAct-Large trained with this history dropout
+    (`History-dropout-Large`); 0: none."""
+    scaling_stress: bool = True
+    """Every size of the scaling curve through the stress protocol too (False: the curve on the paper's
+    protocol alone; the stress protocol still runs on the models that the claims compare)."""
+
+    def __post_init__(self):
+        require(
+            *(
+                (len(v) > 0 and distinct(v) and min(v) >= 0, f"{k}: {v}, expected distinct seeds >= 0")
+                for k, v in (
+                    ("seeds", self.seeds),
+                    ("pretrain_seeds", self.pretrain_seeds),
+                    ("ablation_seeds", self.ablation_seeds),
+                )
+            ),
+            (
+                distinct(self.large_seeds) and all(s >= 0 for s in self.large_seeds),
+                f"large_seeds: {self.large_seeds}, expected distinct seeds >= 0 (or none: seeds)",
+            ),
+            *at_least(self, 1, "jobs", "train_prompts", "val_prompts", "stress_prompts", "curve_prompts"),
+            *(
+                (distinct(v) and all(r > 0 for r in v), f"{k}: {v}, expected distinct rollout counts > 0")
+                for k, v in (("scaling_rollouts", self.scaling_rollouts), ("finetune_rollouts", self.finetune_rollouts))
+            ),
+            *positive(self, "push_seconds", "continuation_seconds", "gain_windows", "offline_windows"),
+            (
+                all(0 < k and CONTEXT % k == 0 for k in (*self.context_lengths, *self.context_cuts)),
+                f"context_lengths, context_cuts: {self.context_lengths}, {self.context_cuts}, expected divisors of "
+                f"the {CONTEXT}-step windows",
+            ),
+            (
+                distinct(self.context_seeds) and all(s >= 0 for s in self.context_seeds),
+                f"context_seeds: {self.context_seeds}, expected distinct seeds >= 0 (or none: ablation_seeds)",
+            ),
+            (
+                self.reduced_observations in (None, *OBSERVATION_SETS) and self.reduced_observations != "full",
+                f"reduced_observations: {self.reduced_observations!r}, expected null or a reduced observation set: "
+                f"{', '.join(k for k in OBSERVATION_SETS if k != 'full')}",
+            ),
+            (0 <= self.history_dropout < 1, f"history_dropout: {self.history_dropout}, expected 0 <= p < 1"),
+            *at_least(self, 0, "long_noise"),
+            (all(p > 0 for p in self.pushes), f"pushes: {self.pushes}, expected impulses > 0"),
+            (self.long_seconds >= 0, f"long_seconds: {self.long_seconds}, expected >= 0 (0: no long condition)"),
+            (
+                len(self.long_splits) > 0 and set(self.long_splits) <= {"train", "val"},
+                f"long_splits: {self.long_splits}, expected some of train, val",
+            ),
+        )
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """`make calibrate`: the sweep that chose the training recipe (hmg.study.calibrate)."""
+
+    jobs: int = 1
+    """Training runs at once."""
+    push: float = 20.0
+    """The pushed condition's impulse (N·s)."""
+    prompts: int = 2
+    """Validation episodes per behaviour and point."""
+    points: tuple[dict, ...] = ()
+    """One training run each: a regime, a data set, and TrainConfig overrides (lr, dropout, steps, ...)."""
+    budgets: tuple[int, ...] = ()
+    """Candidates for the budget N (train.budget), the step cap of the runs on Large: read off MoCapAct-Large's
+    calibration run, trained to the largest."""
+    minutes: float = 0.0
+    """The time budget: the study's training at N, estimated from the calibration runs' pace and steps, must
+    fit in this many minutes (0: no limit); N is the largest that fits."""
+    seed: int = 100
+    """Training seed of every point: one that the study does not use, so the recipe is not chosen on its runs."""
+
+    def __post_init__(self):
+        require(
+            *at_least(self, 1, "jobs", "prompts"),
+            *at_least(self, 0, "push", "minutes", "seed"),
+            (all(n > 0 for n in self.budgets), f"budgets: {self.budgets}, expected step counts > 0"),
+        )
+        for i, point in enumerate(self.points):
+            require(({"regime", "data"} <= set(point), f"points[{i}]: {point}, expected a regime and a data set"))
+            check_section(TrainConfig, point, f"points[{i}]")
