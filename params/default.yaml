@@ -18,34 +18,32 @@ data:
   quality_rollouts: 3     # noisy 10-s rollouts per in-place behaviour in the expert-quality table;
   locomotion_quality_rollouts: 8  # per stepping one 8: a family's 11 x 8 = 88 decide whether it ships
   seed: 0
-  workers: 2
+  workers: auto
 # Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 (`make calibrate`, figures/calibration.md).
-# Every run: linear warm-up, then a constant rate, validated every 50 steps on 1024 fixed windows; it stops 4
-# validations after its best (early stopping) and its best checkpoint is the one evaluated. Pretraining and the runs on Large stop at
-# N = train.budget at the latest (the largest N whose study fits the 90-min `make`); the runs on Small or a share
-# of it (HMG, MoCapAct-Small and their sizes, train.small_data) at a cap they do not reach. Each run keeps its
-# weights at steps 50 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time, 1 thread each.
+# Every run: linear warm-up, then a constant rate, validated every 50 steps on 1024 fixed windows; it stops by
+# patience (early stopping) under a cap of 20000 steps that no run of the default scale reaches, and its best
+# checkpoint is the one evaluated (the stopping rule: `make calibrate`, figures/calibration_stopping.md). Each
+# run keeps its weights at steps 50 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time,
+# 1 thread each, the longest first.
 train:
-  budget: 600             # `make calibrate` (figures/calibration_budget.md): the largest N whose training fits 50 min
   common: {preset: micro, dropout: 0.0, batch_size: 64, lr: 1.0e-3, schedule: constant, warmup: 100,
            weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, snapshot_from: 50,
-           checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1}
+           checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1, steps: 20000}
   pretrain: {data: large}
   finetune: {data: small, lr: 1.0e-3, warmup: 20, freeze: none}    # calibrated: best validation MSE (paper: 3e-7)
   scratch: {data: large}                    # Large, Small, the memoryless model and the scaling curve
-  small_data: {steps: 4000}
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
-rollout: {max_steps: 500, batch_size: 64, workers: 2, seed: 0}
+rollout: {max_steps: 500, batch_size: 64, workers: auto, seed: 0}
 # The study: seeds, and the two evaluation protocols (the paper's, above, and a stress protocol).
 study:
   seeds: [0, 1, 2, 3, 4]    # HMG and MoCapAct-Small, the two sides of data_efficiency
-  large_seeds: [0, 1, 2]
+  large_seeds: [0, 1, 2, 3, 4]
   pretrain_seeds: [0, 1]    # HMG seed s fine-tunes from pretraining run s mod 2
   ablation_seeds: [0, 1]
-  jobs: 2
+  jobs: auto
   train_prompts: 1          # 30 training behaviours x 1 prompt x 5 seeds = 150 episodes per model
   val_prompts: 4            # 12 validation behaviours x 4 prompts x 5 seeds = 240 episodes per model
   curve_prompts: 1          # the closed-loop curves: 12 episodes per checkpoint and seed
@@ -69,18 +67,26 @@ study:
   context_cuts: [1, 4, 16]
   reduced_observations: no_activation
   history_dropout: 0.5
-# make calibrate: one seed per point (100, which the study does not use), the remaining train parameters as above.
+# make calibrate (figures/calibration*.md): every candidate at three seeds that the study does not use, each run
+# trained on past its best (it waits as many steps again as it took to its best) so that the candidate stopping
+# rules can be replayed on its validation curve; the rules and the choices were fixed before the runs
+# (docs/decision-log.md, 2026-12-23).
 calibration:
-  jobs: 2
-  seed: 100
-  budgets: [600, 800, 1000, 1200]
-  minutes: 50               # the study's training, of the 90-min `make` (data about 12, evaluation about 20)
-  push: 20.0
-  prompts: 2
+  jobs: auto
+  seeds: [100, 101, 102]
+  prompts: 2                # closed loop on the 30 training behaviours, 2 prompts each
+  watch: {patience: 4, patience_share: 1.0, steps: 8000}
+  stopping:
+    - {patience: 4}
+    - {patience: 8}
+    - {patience: 4, patience_share: 0.25}
+    - {patience: 4, patience_share: 0.5}
+  tolerance: 0.03
   points:
-    - {regime: scratch, data: small}
-    - {regime: scratch, data: small, fraction: 0.5}
-    - {regime: finetune, data: small, lr: 1.0e-3, warmup: 100}
-    - {regime: finetune, data: small, lr: 3.0e-4, warmup: 100}
-    - {regime: finetune, data: small, lr: 1.0e-3, warmup: 20}
-    - {regime: scratch, data: large}
+    - {regime: scratch, data: large}                 # MoCapAct-Large
+    - {regime: scratch, data: small}                 # MoCapAct-Small
+    - {regime: finetune, data: small, lr: 1.0e-3}    # full fine-tuning at three rates
+    - {regime: finetune, data: small, lr: 3.0e-4}
+    - {regime: finetune, data: small, lr: 1.0e-4}
+    - {regime: finetune, data: small, freeze: trunk} # the new head alone
+    - {regime: finetune, data: small, head_first: 200}  # LP-FT: the head, then everything

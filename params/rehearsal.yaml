@@ -25,6 +25,6 @@ study: {seeds: [0], ablation_seeds: [0], jobs: 1, train_prompts: 1, val_prompts:
         context_cuts: [16]}       # the history study's path (a cut, its tables, the report), not its runs: CI's time
 calibration:
   jobs: 1
-  budgets: [5]
+  watch: {steps: 2}
   points:
     - {regime: finetune, data: small, steps: 1}

@@ -26,8 +26,11 @@ study: {seeds: [0, 1], pretrain_seeds: [0, 1], ablation_seeds: [0], jobs: 2, tra
         context_lengths: [1, 8, 32], context_cuts: [8], reduced_observations: no_activation, history_dropout: 0.5}
 calibration:
   jobs: 2
-  budgets: [20]
+  seeds: [100, 101]
+  prompts: 1
+  watch: {patience: 2, patience_share: 1.0, steps: 40}
+  stopping: [{patience: 2}, {patience: 2, patience_share: 0.5}]
   points:
-    - {regime: finetune, data: small, steps: 20}
-    - {regime: scratch, data: small, steps: 20}
-    - {regime: scratch, data: large}
+    - {regime: scratch, data: small}
+    - {regime: finetune, data: small, lr: 3.0e-4}
+    - {regime: finetune, data: small, head_first: 10}

@@ -77,6 +77,14 @@ def test_same_seed_same_records_whatever_the_process_count(setup, tmp_path):
         progress=False,
     )
     assert len({r["start"] for r in a}) > 1  # random start frames
+    # One worker or two, the same batches: the very same records.
+    one = R.evaluate(out / "s", clips, paths.clips, RolloutConfig(**{**cfg.__dict__, "workers": 1}), progress=False)
+    assert [(r["clip"], r["episode"]) for r in one] == [(r["clip"], r["episode"]) for r in a]
+    for r, s in zip(a, one):
+        assert r.keys() == s.keys()
+        for k in r:
+            np.testing.assert_array_equal(np.asarray(r[k]), np.asarray(s[k]), err_msg=k)
+    # Another batch size: the same episodes up to float summation order.
     for key, r in by_key(a).items():
         s = by_key(b)[key]
         assert (r["start"], r["length"], r["fell"]) == (s["start"], s["length"], s["fell"])

@@ -8,6 +8,7 @@ import pytest
 
 from hmg.__main__ import main
 from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
+from hmg.mocapact.dataset import read_split
 from hmg.paths import RunPaths
 from hmg.study import ModelSpec, Study
 from hmg.study.claims import Claims
@@ -17,19 +18,25 @@ from hmg.study.scaling import crossing, protocols
 def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     paths, _ = tiny_runs
     assert main(["calibrate", "--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
-    figures = paths.root / "figures"
+    figures, runs = paths.root / "figures", paths.root / "calibration"
     table = pd.read_csv(figures / "calibration.csv")
-    columns = ["regime", "data", "share of the set", "lr", "dropout", "warmup", "step cap", "steps"]
-    assert list(table.columns[:8]) == columns
-    assert list(table.regime) == ["finetune", "scratch", "scratch"] and set(table.stopped) <= {"patience", "cap"}
-    assert (figures / "calibration.png").exists() and (figures / "calibration_budget.png").exists()
-    large = json.loads((paths.root / "calibration" / "datalarge-regimescratch" / "config.json").read_text())
-    assert large["train"]["seed"] == 100 and large["train"]["steps"] == 20  # the calibration seed, the largest N
-    budget = pd.read_csv(figures / "calibration_budget.csv")
-    assert list(budget.N) == [20] and list(budget.chosen) == [True]
-    assert {"large: still improving at N", "small: stopped", "small: training MSE still falling"} <= set(budget.columns)
-    caption = (figures / "calibration_budget.md").read_text()
-    assert "params/smoke.yaml has train.budget = 60" in caption and "seed 100" in caption
+    assert list(table.columns[:7]) == ["candidate", "seed", "regime", "data", "lr", "freeze", "head first"]
+    assert list(table.seed) == [100, 101] * 3 and list(table.regime) == ["scratch"] * 2 + ["finetune"] * 4
+    behaviours = len(read_split(paths.dataset("large"), "train"))
+    assert (table["training episodes"] == behaviours).all()  # 1 prompt per training behaviour, no validation one
+    # Every run trains on past its best under the watch rule; fine-tuning seed s starts from pretraining s.
+    tuned = json.loads((runs / "datasmall-head_first10-regimefinetune-s101" / "config.json").read_text())["train"]
+    assert (tuned["seed"], tuned["head_first"], tuned["patience_share"], tuned["steps"]) == (101, 10, 1.0, 40)
+    assert (runs / "datasmall-head_first10-regimefinetune-s101" / tuned["init"]).resolve() == runs / "pretrain-s101"
+    candidates = pd.read_csv(figures / "calibration_candidates.csv")
+    assert list(candidates.seeds) == [2, 2, 2] and candidates.chosen.sum() == 1
+    tuned_rows = candidates[candidates.regime == "finetune"]
+    assert candidates.chosen[tuned_rows["mean length over runs (s)"].idxmax()]  # the rule: the longest mean
+    stopping = pd.read_csv(figures / "calibration_stopping.csv")
+    assert list(stopping.runs) == [8, 8] and stopping.chosen.sum() <= 1  # 2 pretraining + 6 candidate curves
+    per_run = pd.read_csv(figures / "calibration_stopping_runs.csv")
+    assert len(per_run) == 16 and (per_run.dropna().stop <= 40).all()
+    assert (figures / "calibration.png").exists() and (figures / "calibration_stopping.png").exists()
 
 
 def test_sizes_of_the_scaling_curve_are_nested_shares_of_small_or_large():
@@ -190,3 +197,36 @@ def test_the_status_line_names_each_running_run_its_step_and_the_time_left(tmp_p
         "training: 1 of 3 runs done, 1 running, 1 queued, at most 2 min left"
     )  # 1800 steps at 0.1 s, 2 jobs
     assert "running step 200/1000, best val 0.5 at 100" in line
+
+
+def test_training_runs_give_the_same_files_one_or_two_at_a_time(tiny_runs, tmp_path):
+    """`study.jobs` (auto: the cores) changes how many runs train at once, never what they write."""
+    import dataclasses
+
+    import torch
+
+    from hmg.io import read_jsonl
+    from hmg.study.training import train_models
+
+    paths, _ = tiny_runs
+    params = load_params("smoke")
+    runs = {}
+    for jobs in (1, 2):
+        root = tmp_path / f"jobs{jobs}" / "smoke"
+        root.mkdir(parents=True)
+        for name in ("data", "clips"):
+            (root / name).symlink_to(paths.root / name)
+        study = Study(
+            dataclasses.replace(params, study=dataclasses.replace(params.study, jobs=jobs)), RunPaths("smoke", root)
+        )
+        records = train_models(study, ["MoCapAct-Small"], progress=False)
+        assert [r["seed"] for r in records] == [0, 1]
+        runs[jobs] = [study.run_dir(study.models["MoCapAct-Small"], s) for s in (0, 1)]
+    timing = ("wall_s", "samples_per_s")
+    for one, two in zip(runs[1], runs[2]):
+        assert [{k: v for k, v in e.items() if k not in timing} for e in read_jsonl(one / "log.jsonl")] == [
+            {k: v for k, v in e.items() if k not in timing} for e in read_jsonl(two / "log.jsonl")
+        ]
+        a, b = (torch.load(r / "best.pt", weights_only=False)["model"] for r in (one, two))
+        assert all(torch.equal(a[k], b[k]) for k in a)
+        assert (one / "config.json").read_bytes() == (two / "config.json").read_bytes()

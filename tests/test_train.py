@@ -266,3 +266,35 @@ def test_constant_schedule_warms_up_then_holds():
     assert learning_rate(cfg, 0) == pytest.approx(1e-4) and learning_rate(cfg, 9) == pytest.approx(1e-3)
     assert learning_rate(cfg, 10) == learning_rate(cfg, 99) == 1e-3
     assert [s for s in range(1, 500) if is_snapshot(cfg, s)] == [25, 50, 100, 200, 400]
+
+
+def test_lp_ft_trains_the_head_alone_first_then_everything(tiny_runs, tmp_path):
+    paths, _ = tiny_runs
+    out = tmp_path / "models"
+    assert run(paths, "pretrain", "--steps", "20", "--data", "large", "--out", str(out / "pre")) == 0
+    args = "--steps 20 --data small --head-first 10 --snapshot-from 10".split()
+    assert run(paths, "finetune", *args, "--init", str(out / "pre"), "--out", str(out / "lpft")) == 0
+    pre = weights(out / "pre" / "best.pt")
+    probed, tuned = (weights(out / "lpft" / "snapshots" / f"step-{s}.pt") for s in (10, 20))
+    trunk = [k for k in pre if not k.startswith("head.")]
+    assert_same_weights({k: pre[k] for k in trunk}, {k: probed[k] for k in trunk})  # 10 steps: the head alone
+    assert not torch.equal(probed["head.weight"], tuned["head.weight"])
+    assert not torch.equal(probed["blocks.0.attn.key.weight"], tuned["blocks.0.attn.key.weight"])
+
+
+def test_a_growing_patience_stops_where_the_calibration_replays_it(tiny_runs, tmp_path):
+    """The training loop and `replay` (which the calibration runs on saved curves) are one rule."""
+    from hmg.learn.stopping import StoppingRule, replay
+
+    paths, _ = tiny_runs
+    args = "--steps 400 --data small --fraction 0.5 --patience 2 --patience-share 1.0".split()
+    assert run(paths, "scratch", *args, "--out", str(tmp_path / "run")) == 0
+    record = json.loads((tmp_path / "run" / "record.json").read_text())
+    val = [(e["step"], e["val_mse"]) for e in read_jsonl(tmp_path / "run" / "log.jsonl") if "val_mse" in e]
+    replayed = replay(StoppingRule(2, 1.0, 10), val)
+    assert record["stopped"] == "patience" and record["steps"] >= 2 * record["best_step"]
+    assert (replayed["stop"], replayed["best step"], replayed["best"]) == (
+        record["steps"],
+        record["best_step"],
+        record["best_val_mse"],
+    )

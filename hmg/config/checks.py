@@ -4,6 +4,7 @@ naming the file, the section, the key and what was expected."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import types
 import typing
@@ -23,6 +24,24 @@ def distinct(values: tuple) -> bool:
 def at_least(config, low: int, *names: str) -> list[tuple[bool, str]]:
     """`require` checks that each named field of `config` is >= `low`."""
     return [(getattr(config, n) >= low, f"{n}: {getattr(config, n)}, expected >= {low}") for n in names]
+
+
+def cores() -> int:
+    """The cores this process may use (its CPU affinity): what a count of `auto` stands for."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def counts(config, *names: str) -> list[tuple[bool, str]]:
+    """Each named field of a frozen `config` that counts processes: `auto` becomes `cores()`; `require` checks
+    that each is then an integer >= 1."""
+    for n in names:
+        if getattr(config, n) == "auto":
+            object.__setattr__(config, n, cores())
+    return [
+        (isinstance(getattr(config, n), int) and getattr(config, n) >= 1, f"{n}: {getattr(config, n)!r}, expected auto "
+         "(the cores this process may use) or an integer >= 1")
+        for n in names
+    ]  # fmt: skip
 
 
 def positive(config, *names: str) -> list[tuple[bool, str]]:

@@ -31,6 +31,12 @@ def _bool(text: str) -> bool:
     return text.lower() in ("true", "1", "yes")
 
 
+def _count(text: str) -> int | str:
+    if text != "auto" and not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected auto or an integer, got {text!r}")
+    return text if text == "auto" else int(text)
+
+
 def add_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()) -> list[str]:
     """One option per field of `cls` (`--batch-size`), its help the field's docstring and default; each
     defaults to None, meaning "as the params file says". Returns the fields added."""
@@ -42,7 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = 
         default = f.default if f.default is not dataclasses.MISSING else None
         help_text = f"{docs.get(f.name, f.name)} (default: the params file's value, else {default})"
         option = f"--{f.name.replace('_', '-')}"
-        if kind.startswith("tuple"):
+        if f.type == "int | str":  # a process count: an integer or auto
+            parser.add_argument(option, dest=f.name, default=None, help=help_text, type=_count)
+        elif kind.startswith("tuple"):
             parser.add_argument(
                 option, dest=f.name, type=float if "float" in kind else int, nargs="+", default=None, help=help_text
             )

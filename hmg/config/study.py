@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
-from hmg.config.checks import at_least, check_section, distinct, positive, require
+from hmg.config.checks import at_least, check_section, counts, distinct, positive, require
 from hmg.config.train import TrainConfig
 from hmg.mocapact.layout import CONTEXT
 from hmg.mocapact.observations import OBSERVATION_SETS
@@ -32,12 +33,13 @@ class RolloutConfig:
     """Impulse in N·s on the pelvis, horizontal, spread over the first policy step."""
     seed: int = 0
     """Start frames, pushes and noise are drawn from (seed, clip, episode)."""
-    workers: int = 2
-    """Processes over batches of episodes; results do not depend on it."""
+    workers: int | str = "auto"
+    """Processes over batches of episodes (auto: the cores this process may use); results do not depend on it."""
 
     def __post_init__(self):
         require(
-            *at_least(self, 1, "episodes_per_clip", "batch_size", "workers"),
+            *at_least(self, 1, "episodes_per_clip", "batch_size"),
+            *counts(self, "workers"),
             *at_least(self, 0, "noise", "push", "seed"),
             (
                 0 < self.prompt_steps < self.max_steps,
@@ -62,8 +64,9 @@ class StudyConfig:
     ablation_seeds: tuple[int, ...] = (0,)
     """Training seeds of every other model: HMG on 1/4 and 1/2 of Small, the memoryless baseline and the
     other sizes of the scaling curve."""
-    jobs: int = 1
-    """Training runs at once, each with train.threads torch threads."""
+    jobs: int | str = "auto"
+    """Training runs at once, each with train.threads torch threads (auto: the cores this process may use);
+    a run's numbers do not depend on it."""
     train_prompts: int = 2
     """The paper's protocol: episodes per training behaviour and model (prompt start frames)."""
     val_prompts: int = 2
@@ -125,7 +128,8 @@ class StudyConfig:
                 distinct(self.large_seeds) and all(s >= 0 for s in self.large_seeds),
                 f"large_seeds: {self.large_seeds}, expected distinct seeds >= 0 (or none: seeds)",
             ),
-            *at_least(self, 1, "jobs", "train_prompts", "val_prompts", "stress_prompts", "curve_prompts"),
+            *at_least(self, 1, "train_prompts", "val_prompts", "stress_prompts", "curve_prompts"),
+            *counts(self, "jobs"),
             *(
                 (distinct(v) and all(r > 0 for r in v), f"{k}: {v}, expected distinct rollout counts > 0")
                 for k, v in (("scaling_rollouts", self.scaling_rollouts), ("finetune_rollouts", self.finetune_rollouts))
@@ -158,31 +162,43 @@ class StudyConfig:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """`make calibrate`: the sweep that chose the training recipe (hmg.study.calibrate)."""
+    """`make calibrate`: the sweep that chose the training recipe and the stopping rule (hmg.study.calibrate)."""
 
-    jobs: int = 1
-    """Training runs at once."""
-    push: float = 20.0
-    """The pushed condition's impulse (N·s)."""
+    jobs: int | str = "auto"
+    """Training runs at once (auto: the cores this process may use)."""
     prompts: int = 2
-    """Validation episodes per behaviour and point."""
+    """Episodes per training behaviour, run and point (the closed-loop criterion)."""
     points: tuple[dict, ...] = ()
-    """One training run each: a regime, a data set, and TrainConfig overrides (lr, dropout, steps, ...)."""
-    budgets: tuple[int, ...] = ()
-    """Candidates for the budget N (train.budget), the step cap of the runs on Large: read off MoCapAct-Large's
-    calibration run, trained to the largest."""
-    minutes: float = 0.0
-    """The time budget: the study's training at N, estimated from the calibration runs' pace and steps, must
-    fit in this many minutes (0: no limit); N is the largest that fits."""
-    seed: int = 100
-    """Training seed of every point: one that the study does not use, so the recipe is not chosen on its runs."""
+    """Candidates, one training run per seed each: a regime, a data set, and TrainConfig overrides (lr, freeze,
+    head_first, ...); fine-tuning points start from the calibration's own pretraining run of their seed."""
+    seeds: tuple[int, ...] = (100,)
+    """Training seeds of every point and of the calibration's pretraining: ones that the study does not use, so
+    that nothing is chosen on its runs."""
+    watch: dict = dataclasses.field(default_factory=dict)
+    """TrainConfig overrides (patience, patience_share) under which every calibration run trains on past its
+    best, so that the candidate stopping rules can be replayed on its validation curve."""
+    stopping: tuple[dict, ...] = ()
+    """Candidate stopping rules ({patience, patience_share}), replayed on every calibration run's curve."""
+    tolerance: float = 0.03
+    """The stopping rule's check: a run continued for half as many steps again finds a best validation MSE at
+    most this share lower."""
 
     def __post_init__(self):
         require(
-            *at_least(self, 1, "jobs", "prompts"),
-            *at_least(self, 0, "push", "minutes", "seed"),
-            (all(n > 0 for n in self.budgets), f"budgets: {self.budgets}, expected step counts > 0"),
+            *at_least(self, 1, "prompts"),
+            *counts(self, "jobs"),
+            (len(self.seeds) > 0 and distinct(self.seeds), f"seeds: {self.seeds}, expected distinct seeds"),
+            (0 < self.tolerance < 1, f"tolerance: {self.tolerance}, expected a share in (0, 1)"),
         )
         for i, point in enumerate(self.points):
             require(({"regime", "data"} <= set(point), f"points[{i}]: {point}, expected a regime and a data set"))
             check_section(TrainConfig, point, f"points[{i}]")
+        check_section(TrainConfig, self.watch, "watch")
+        for i, rule in enumerate(self.stopping):
+            require(
+                (
+                    set(rule) <= {"patience", "patience_share"},
+                    f"stopping[{i}]: {rule}, expected patience, patience_share",
+                )
+            )
+            check_section(TrainConfig, rule, f"stopping[{i}]")

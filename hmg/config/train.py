@@ -45,6 +45,9 @@ class TrainConfig:
     attention (history dropout, against copying the past); 0: off. Validation and control see the history."""
     freeze: str = "none"
     """finetune: none, trunk, or all-but-last-K."""
+    head_first: int = 0
+    """finetune: the first this many steps train the new head alone, the trunk frozen, then every weight
+    `freeze` leaves free (LP-FT: linear probing, then fine-tuning); 0: `freeze` from the first step."""
     loss: str = "mse"
     """mse (mean) or gaussian_nll (MoCapAct: fixed σ = 0.1, summed over batch, time and action dims)."""
     steps: int = 2000
@@ -75,6 +78,9 @@ class TrainConfig:
     patience: int = 0
     """Early stopping: the run stops after this many validations without a new best validation MSE
     (`steps` is then the cap); 0: it trains all `steps`."""
+    patience_share: float = 0.0
+    """Early stopping on a long run: the run also waits at least this share of its best validation's step
+    (0.25: a best at step 4000 waits 1000 steps), so that it does not stop on a bump (hmg.learn.stopping)."""
     snapshot_from: int = 0
     """Keep the weights at log-spaced steps, snapshot_from · 2^k up to the run's last step
     (snapshots/step-<s>.pt, each validated): the closed-loop learning curves; 0: none."""
@@ -119,11 +125,16 @@ class TrainConfig:
             *positive(self, "steps", "batch_size", "lr", "grad_clip"),
             *positive(self, "val_interval", "val_windows", "checkpoint_interval", "log_interval"),
             *at_least(self, 0, "warmup", "weight_decay", "obs_var_floor", "seed", "patience", "snapshot_from"),
+            *at_least(self, 0, "patience_share", "head_first"),
             *at_least(self, 1, "threads"),
             (0 <= self.min_lr_ratio <= 1, f"min_lr_ratio: {self.min_lr_ratio}, expected 0 <= ratio <= 1"),
             (all(0 <= b < 1 for b in self.betas), f"betas: {self.betas}, expected two values in [0, 1)"),
             (self.regime != "finetune" or bool(self.init), "init: missing, finetune needs --init (a pretraining run)"),
             (self.regime == "finetune" or self.freeze == "none", f"freeze: {self.freeze!r} applies to finetune only"),
+            (
+                self.regime == "finetune" or not self.head_first,
+                f"head_first: {self.head_first} applies to finetune only",
+            ),
             (self.regime != "pretrain" or self.loss == "mse", f"loss: {self.loss!r}, pretraining uses mse"),
             (self.regime != "finetune" or self.context is None, "context: finetune keeps the pretrained context"),
         )

@@ -422,8 +422,8 @@ def evaluate(
         if missing:
             raise FileNotFoundError(f"{clips_dir}: no expert reference for clips {missing}")
         episodes = plan_episodes(clips, cfg)
-    # Batches of at most batch_size, as even as the workers allow (results do not depend on batching).
-    size = max(1, min(cfg.batch_size, -(-len(episodes) // max(1, cfg.workers))))
+    # Batches of batch_size whatever the worker count: a batch's numbers then do not depend on how many run at once.
+    size = cfg.batch_size
     jobs = [(episodes[i : i + size], cfg, b) for b, i in enumerate(range(0, len(episodes), size))]
     init = (
         str(clips_dir),

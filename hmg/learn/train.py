@@ -42,6 +42,7 @@ from hmg.learn.checkpoint import (
     save_checkpoint,
 )
 from hmg.learn.model import GPT, preset
+from hmg.learn.stopping import StoppingRule
 from hmg.mocapact.cache import WindowDataset, build_cache, normalisation_stats, remove_made
 from hmg.mocapact.dataset import read_split
 from hmg.mocapact.h5 import DataError
@@ -345,14 +346,8 @@ class Run:
         return ckpt["record"]
 
     def patience_ran_out(self) -> bool:
-        """Early stopping: `patience` validations (at the interval) since the best one, none better."""
-        cfg = self.cfg
-        return (
-            cfg.patience > 0
-            and self.best[1] >= 0
-            and self.step % cfg.val_interval == 0
-            and self.step - self.best[1] >= cfg.patience * cfg.val_interval
-        )
+        """Early stopping: the run has waited long enough since its best validation (hmg.learn.stopping)."""
+        return stopping_rule(self.cfg).stops(self.step, self.best[1])
 
     def checkpoint(self, path: Path, done: bool = False, record: dict | None = None, weights_only: bool = False):
         """Save the run's state to `path` (`weights_only`: what a policy needs, without the optimiser)."""
@@ -396,6 +391,8 @@ class Run:
         model.train()
         while self.step < cfg.steps and not self.patience_ran_out():
             step = self.step
+            if cfg.head_first:  # LP-FT: the trunk's gradients stay None, so AdamW leaves it as it is
+                model.freeze("trunk" if step < cfg.head_first else cfg.freeze)
             torch.manual_seed(cfg.seed * 1_000_003 + step * 1009 + world.rank)  # dropout: a function of the step
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(cfg, step)
@@ -461,6 +458,10 @@ class Run:
         if world.main:
             _write_record(self.out, final)
         return final
+
+
+def stopping_rule(cfg: TrainConfig) -> StoppingRule:
+    return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval)
 
 
 def is_snapshot(cfg: TrainConfig, step: int) -> bool:

@@ -193,7 +193,6 @@ def _premise(x: _Inputs, claims: pd.DataFrame) -> list[str]:
         "",
         _markdown(rows[["protocol", "split", "evidence", "p", "verdict"]]) if len(rows) else "(not measured)",
         "",
-        *([x.read("calibration_budget"), ""] if x.read("calibration_budget") else []),
     ]
 
 
@@ -210,6 +209,12 @@ def _scale(x: _Inputs) -> list[str]:
         "",
         calibration or "The sweep has not been run at this scale (`make calibrate SCALE=…`).",
         "",
+        *(
+            line
+            for name in ("calibration_candidates", "calibration_stopping")
+            for line in (x.read(name), "")
+            if x.read(name)
+        ),
     ]
 
 

@@ -14,7 +14,7 @@ from hmg.config import (
     budget_steps,
 )
 from hmg.io import read_jsonl, save_figure, save_table
-from hmg.learn.train import train
+from hmg.learn.train import stopping_rule, train
 from hmg.processes import die_with_parent
 from hmg.study import plots
 from hmg.study.fingerprint import training_fingerprint
@@ -53,16 +53,29 @@ def train_models(study: Study, names, seeds=None, progress: bool = True) -> list
 
 
 def _train_runs(study: Study, runs: list[tuple[ModelSpec, int]], progress: bool, desc: str) -> list[dict]:
+    """The runs, `study.jobs` at a time, the longest first (so that the last minutes are not one run on one core
+    while the others idle); their records in the order given."""
     parallel = study.config.jobs
+    order = sorted(range(len(runs)), key=lambda i: -expected_length(runs[i][0]))
     caps = {study.run_dir(spec, s): study.train_config(spec, s).steps for spec, s in runs}
-    return in_parallel(
+    done = in_parallel(
         train_model,
-        [(study, spec, s, progress and parallel <= 1) for spec, s in runs],  # parallel: one bar over the runs
+        [(study, *runs[i], progress and parallel <= 1) for i in order],  # parallel: one bar over the runs
         parallel,
         f"{desc} ({parallel} at a time)",
         progress,
         watch=caps,
     )
+    by_run = dict(zip(order, done))
+    return [by_run[i] for i in range(len(runs))]
+
+
+def expected_length(spec: ModelSpec) -> float:
+    """A run's length relative to one on Small: pretraining (the slowest steps, on Large) first, then the runs on
+    Large (its labels or its pseudo-labels), then the rest by their share of the data."""
+    if spec.regime == "pretrain":
+        return 4.0
+    return 2.0 if spec.data in ("large", PSEUDO_LABELLED) else spec.fraction
 
 
 def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: bool = True, watch=None) -> list:
@@ -136,15 +149,17 @@ def models_table(study: Study, names, seeds=None, table_name: str = "models") ->
 def training_rule(study: Study) -> str:
     """The scale's step rule in words."""
     params, budget = study.params, study.params.budget
-    small = params.train.get("small_data", {})
-    patience = params.train_config("scratch", data="small").patience
+    small = params.train_config("scratch", data="small")
+    rule = stopping_rule(small).name
     if budget is None:
-        return ""
-    if small:
+        large = params.train_config("scratch", data="large")
+        caps = {params.train_config("pretrain").steps, large.steps, small.steps}
+        cap = f"a cap of {caps.pop()} steps" if len(caps) == 1 else "its regime's step cap"
+        return f"Every run stops by early stopping ({rule}, counted in validations after its best) under {cap}."
+    if params.train.get("small_data"):
         return (
             f"Pretraining and the runs on Large take at most N = {budget} optimiser steps; every run on Small or a "
-            f"share of it at most {params.train_config('scratch', data='small').steps}, stopped {patience} "
-            "validations after its best."
+            f"share of it at most {small.steps}, stopped by early stopping ({rule})."
         )
     return (
         f"The paper's budget rule: pretraining and every from-scratch run take N = {budget} optimiser steps, "
