@@ -47,7 +47,9 @@ test: $(ENV)
 # The collection resumes where a killed run stopped, and rebuilds when its parameters or code change.
 data: $(RUNS)/data/.done
 $(RUNS)/data/.done: $(ENV) params/$(SCALE).yaml $(DATA_SRC)
+	$(PY) -m hmg progress start data --scale $(SCALE)
 	$(PY) -m hmg data --scale $(SCALE) $(if $(MOCAPACT),--mocapact-dir $(MOCAPACT))
+	$(PY) -m hmg progress done data --scale $(SCALE)
 	touch $@
 
 # A stand-in of the MoCapAct release: a scale's embedded rollouts in the release's layout, all 2868 columns
@@ -80,8 +82,10 @@ NB_SRC    := $(filter-out hmg/__main__.py hmg/cli/% hmg/bench/% hmg/study/calibr
                           hmg/study/publish.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
-	$(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) && mv $(@D)/.$*.tmp.ipynb $@ \
-	    || { rm -f $(@D)/.$*.tmp.ipynb; exit 1; }
+	$(PY) -m hmg progress start $* --scale $(SCALE)
+	HMG_MAKE_PLAN=$(@D)/.make_plan.json $(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) \
+	    && mv $(@D)/.$*.tmp.ipynb $@ || { rm -f $(@D)/.$*.tmp.ipynb; exit 1; }
+	$(PY) -m hmg progress done $* --scale $(SCALE)
 	$(PY) -m hmg publish $@ --scale $(SCALE)
 $(NB_DIR)/01_data.ipynb: $(RUNS)/data/.done
 $(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb

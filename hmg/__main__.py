@@ -22,6 +22,7 @@ VERBS = (
     study.add_calibrate,
     study.add_verify,
     study.add_publish,
+    study.add_progress,
     bench.add_divergence,
     learn.add_model,
     bench.add_bench,

@@ -76,3 +76,31 @@ def add_publish(verb) -> None:
     )
     p.add_argument("notebooks", nargs="+", metavar="NOTEBOOK", help="executed notebooks (runs/<scale>/notebooks/)")
     common(p, quiet=False)
+
+
+def progress(args) -> int:
+    from hmg.study import progress as make_progress  # noqa: PLC0415
+
+    params = load_params(args.scale)
+    paths = RunPaths.for_scale(params.scale, args.runs)
+    paths.notebooks.mkdir(parents=True, exist_ok=True)
+    if args.action == "start":
+        print(make_progress.start(args.step, paths.figures, paths.notebooks), flush=True)
+    else:
+        seconds = make_progress.done(args.step, paths.figures, paths.notebooks)
+        print(f"make: {args.step} took {seconds / 60:.1f} min")
+    return 0
+
+
+def add_progress(verb) -> None:
+    """`progress` and its options."""
+    p = verb(
+        progress,
+        "a step of make starts or ends: the whole make's time left from the last make's step times "
+        "(<figures>/make_times.*), which each step's end updates (make runs it)",
+    )
+    p.add_argument(
+        "action", choices=("start", "done"), help="the step starts (write its plan) or ends (record its time)"
+    )
+    p.add_argument("step", help="data or a notebook's name (03_models)")
+    common(p, quiet=False)

@@ -21,8 +21,9 @@ import pandas as pd
 from hmg.paths import ROOT
 
 INTERVAL = re.compile(r"^\[\s*([^,\]]+),\s*([^,\]]+)\]$")
-# The executed notebooks record how a run went (its status lines, its warnings), not what it found: not compared.
-EXECUTED = "notebooks/"
+# The executed notebooks and the make's step times record how a run went (its status lines, its warnings, its
+# pace), not what it found: not compared.
+EXECUTED = ("notebooks/", "make_times.")
 CLAIM_KEY = ("claim", "protocol", "split")
 
 

@@ -8,12 +8,15 @@ from concurrent.futures import Future, wait
 from pathlib import Path
 
 from hmg.io import read_jsonl
+from hmg.study import progress
 
 EVERY_S = 30.0
 
 
 def say(line: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {line}", flush=True)
+    """A status line, with the whole make's time left where a make runs this step (hmg.study.progress)."""
+    make = progress.status()
+    print(f"[{time.strftime('%H:%M:%S')}] {line}" + (f" | {make}" if make else ""), flush=True)
 
 
 def _minutes(seconds: float) -> str:

@@ -1,0 +1,102 @@
+"""How long the whole `make` has left: each step's time in the last make (`make_times.*` beside the figures,
+written as each step ends), and a plan for the step in progress that the status lines read.
+
+    python -m hmg progress start 03_models --scale default   # before a step: the plan, and one line
+    python -m hmg progress done 03_models --scale default    # after it: its time into make_times
+
+The steps are the data and the notebooks in their order. While a step runs, the time left is what the last
+make's step took minus what this one has taken so far (not below zero), plus the last make's times of the steps
+after it that have not run since it started: an estimate for `make figures` on the machine that made the table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from hmg.config.checks import cores
+from hmg.io import save_table, write_json
+from hmg.paths import ROOT
+
+TABLE = "make_times"
+PLAN = "HMG_MAKE_PLAN"  # the environment variable that names the plan of the step in progress
+
+
+def steps() -> list[str]:
+    """The data, then the notebooks in their order."""
+    return ["data", *sorted(p.stem for p in (ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))]
+
+
+def last_times(figures: Path) -> dict[str, float]:
+    """Each step's seconds in the last make (none: an empty table)."""
+    path = figures / f"{TABLE}.csv"
+    if not path.exists():
+        return {}
+    table = pd.read_csv(path)
+    return dict(zip(table.step, table.seconds))
+
+
+def plan_path(notebooks: Path) -> Path:
+    return notebooks / ".make_plan.json"
+
+
+def start(step: str, figures: Path, notebooks: Path) -> str:
+    """Write the plan of `step`, starting now; one line with the estimate for the whole make."""
+    order, times, now = steps(), last_times(figures), time.time()
+    if step not in order:
+        raise ValueError(f"step {step!r}: expected one of {', '.join(order)}")
+    later = order[order.index(step) + 1 :]
+    pending = [s for s in later if not _ran_since(notebooks / f"{s}.ipynb", now)]
+    plan = {
+        "step": step,
+        "started": now,
+        "expected_s": times.get(step),
+        "after_s": sum(times.get(s, 0.0) for s in pending),
+        "unknown": [s for s in (step, *pending) if s not in times],
+    }
+    write_json(plan_path(notebooks), plan)
+    return f"make: {step} starts; {remaining(plan, now)}"
+
+
+def _ran_since(executed: Path, when: float) -> bool:
+    return executed.exists() and executed.stat().st_mtime >= when
+
+
+def remaining(plan: dict, now: float) -> str:
+    """The whole make's time left, in words."""
+    own = max((plan["expected_s"] or 0.0) - (now - plan["started"]), 0.0)
+    line = f"the whole make about {(own + plan['after_s']) / 60:.0f} min left (the last make's step times)"
+    return line + (f"; no time yet for {', '.join(plan['unknown'])}" if plan["unknown"] else "")
+
+
+def status() -> str:
+    """The make's time left for a status line, where a make runs this process's step; else nothing."""
+    path = os.environ.get(PLAN)
+    if not path or not Path(path).exists():
+        return ""
+    return remaining(json.loads(Path(path).read_text()), time.time())
+
+
+def done(step: str, figures: Path, notebooks: Path) -> float:
+    """Record the seconds of `step` (since its plan was written) in `make_times.*`."""
+    plan = json.loads(plan_path(notebooks).read_text()) if plan_path(notebooks).exists() else {}
+    if plan.get("step") != step:
+        raise ValueError(f"{plan_path(notebooks)}: no plan for {step!r} (run `python -m hmg progress start {step}`)")
+    seconds = time.time() - plan["started"]
+    times = last_times(figures) | {step: seconds}
+    table = pd.DataFrame(
+        [{"step": s, "seconds": times[s], "minutes": times[s] / 60, "cores": cores()} for s in steps() if s in times]
+    )
+    save_table(
+        table,
+        figures,
+        TABLE,
+        "How long each step of the last `make` took (wall clock, on the machine of `cores`); the status lines "
+        "estimate a make's time left from it.",
+    )
+    plan_path(notebooks).unlink()
+    return seconds
