@@ -115,6 +115,9 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
         "pretrain", "Scratch-0.5", "Scratch-1", "MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG",
         "IDM-Large",
     }  # fmt: skip
+    history = pd.read_csv(figures / "models_history.csv")  # the history study's runs, their pretraining included
+    assert {"MoCapAct-Large", "Memoryless-Large", "pretrain (no_activation)"} <= set(history.model)
+    assert set(history.stopped) <= {"patience", "cap"} and history["best val MSE"].notna().all()
     scaling = pd.read_csv(figures / "scaling.csv")
     assert list(scaling.columns[:1]) == ["regime"] and {
         "rollouts_per_snippet",

@@ -175,8 +175,9 @@ class CalibrationConfig:
     """Training seeds of every point and of the calibration's pretraining: ones that the study does not use, so
     that nothing is chosen on its runs."""
     watch: dict = dataclasses.field(default_factory=dict)
-    """TrainConfig overrides (patience, patience_share) under which every calibration run trains on past its
-    best, so that the candidate stopping rules can be replayed on its validation curve."""
+    """TrainConfig overrides (patience, patience_share, steps) under which the calibration's pretraining and
+    from-scratch runs train on past their best, so that the candidate stopping rules can be replayed on their
+    validation curves (the fine-tuning candidates train under the scale's own rule)."""
     stopping: tuple[dict, ...] = ()
     """Candidate stopping rules ({patience, patience_share}), replayed on every calibration run's curve."""
     tolerance: float = 0.03

@@ -5,9 +5,10 @@
 Every point of `params/<scale>.yaml` calibration.points is a candidate: the scale's train parameters for its
 regime and data, then the point's own (lr, freeze, head_first, ...), trained once per calibration seed (seeds
 the study does not use), `calibration.jobs` at a time, beside the calibration's own pretraining runs, which the
-fine-tuning points start from (seed s from pretraining s). Every run trains under `calibration.watch`, a
-patience generous enough that it goes on well past its best, so that its validation curve shows what each
-candidate stopping rule (`calibration.stopping`) would have done:
+fine-tuning points start from (seed s from pretraining s). The pretraining runs and the runs from scratch train
+under `calibration.watch`, a patience generous enough that they go on well past their best, so that their
+validation curves show what each candidate stopping rule (`calibration.stopping`) would have done; the
+fine-tuning candidates train under the scale's own rule, as the study's runs do:
 
 - `calibration_stopping.*`: each rule replayed on every curve (hmg.learn.stopping.replay): where it stops, and
   by how much the best validation MSE fell when the run went on for half as many steps again. The rule chosen
@@ -53,8 +54,8 @@ def run_dir(study: Study, point: dict, seed: int):
 def train_point(study: Study, point: dict, seed: int) -> dict:
     """One candidate's run at one calibration seed: the study's recipe for its regime and data, then the
     point's own settings, then the watch rule; a fine-tuning point starts from the pretraining of its seed."""
-    watch = study.params.calibration.watch
     out = run_dir(study, point, seed)
+    watch = study.params.calibration.watch if point["regime"] != "finetune" else {}
     if point == PRETRAINING:
         return train(study.train_config(PRETRAIN, seed, **watch), out, study.paths, progress=False)
     spec = ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
@@ -74,13 +75,11 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     first.sort(key=lambda p: (p["regime"] != "pretrain", p["data"] != "large"))
     runs = [(p, s) for p in first for s in section.seeds]
     in_parallel(train_point, [(study, p, s) for p, s in runs], section.jobs, "calibration runs", progress)
-    if section.stopping:  # the curves so far, before the fine-tuning points that wait for pretraining
+    if section.stopping:  # the curves: pretraining and the runs from scratch, trained on past their best
         stopping_table(study, runs)
     later = [(study, p, s) for p in tuned for s in section.seeds]
     in_parallel(train_point, later, section.jobs, "fine-tuning points", progress)
     runs += [(p, s) for _, p, s in later]
-    if section.stopping:
-        stopping_table(study, runs)
     return candidates_table(study, [(p, s) for p, s in runs if p != PRETRAINING])
 
 

@@ -205,6 +205,7 @@ def _scale(x: _Inputs) -> list[str]:
         x.read("models"),
         "",
         *(["The scaling curve's runs:", "", x.read("models_scaling"), ""] if x.read("models_scaling") else []),
+        *(["The history study's runs:", "", x.read("models_history"), ""] if x.read("models_history") else []),
         "## Calibration of the recipe (`make calibrate`)",
         "",
         calibration or "The sweep has not been run at this scale (`make calibrate SCALE=…`).",

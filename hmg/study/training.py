@@ -94,9 +94,12 @@ def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: boo
 def models_table(study: Study, names, seeds=None, table_name: str = "models") -> pd.DataFrame:
     """The "Models used for evaluation" table (`<table_name>.*`), from the runs' own configurations and records."""
     rows, runs = [], {}
-    pretraining = [("pretrain", PRETRAIN, s) for s in study.pretraining_seeds()]
+    pretraining = [  # the runs that the fine-tuned models of `names` start from, each observation set's
+        ("pretrain" if spec == PRETRAIN else f"pretrain ({spec.observations})", spec, s)
+        for spec, s in study.pretraining_runs(names, seeds)
+    ]
     for name, spec, seed in [*pretraining, *((n, study.models[n], s) for n in names for s in study.seeds_of(n, seeds))]:
-        d = study.trained_run(name, seed)
+        d = study.trained_run(name, seed) if name in study.models or spec == PRETRAIN else study.run_dir(spec, seed)
         runs[d.name] = d
         config, record = json.loads((d / "config.json").read_text()), json.loads((d / "record.json").read_text())
         train_config, windows = config["train"], config["train_windows"]
