@@ -56,3 +56,22 @@ def model_from_checkpoint(path: str | os.PathLike) -> GPT:
 def save_checkpoint(path: Path, state: dict) -> None:
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
+
+
+# -- snapshots: the weights at log-spaced steps, for the closed-loop learning curves -------------------------
+def is_snapshot(cfg, step: int) -> bool:
+    """Whether `step` is one of the log-spaced steps snapshot_from · 2^k of a run (its TrainConfig `cfg`)."""
+    if cfg.snapshot_from <= 0 or step < cfg.snapshot_from or step % cfg.snapshot_from:
+        return False
+    ratio = step // cfg.snapshot_from
+    return ratio & (ratio - 1) == 0
+
+
+def snapshot_path(run: Path, step: int) -> Path:
+    return run / "snapshots" / f"step-{step}.pt"
+
+
+def snapshots(run: Path) -> dict[int, Path]:
+    """A run's snapshots by step, in order."""
+    found = {int(p.stem.removeprefix("step-")): p for p in (run / "snapshots").glob("step-*.pt")}
+    return dict(sorted(found.items()))

@@ -36,10 +36,12 @@ from hmg.config import TrainConfig
 from hmg.io import read_jsonl, reclaim_temporaries, write_json, write_text
 from hmg.learn.checkpoint import (
     TrainingError,
+    is_snapshot,
     load_checkpoint,
     model_from_checkpoint,
     resolve_checkpoint,
     save_checkpoint,
+    snapshot_path,
 )
 from hmg.learn.model import GPT, preset
 from hmg.learn.stopping import StoppingRule
@@ -462,24 +464,6 @@ class Run:
 
 def stopping_rule(cfg: TrainConfig) -> StoppingRule:
     return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval)
-
-
-def is_snapshot(cfg: TrainConfig, step: int) -> bool:
-    """Whether `step` is one of the log-spaced steps snapshot_from · 2^k."""
-    if cfg.snapshot_from <= 0 or step < cfg.snapshot_from or step % cfg.snapshot_from:
-        return False
-    ratio = step // cfg.snapshot_from
-    return ratio & (ratio - 1) == 0
-
-
-def snapshot_path(run: Path, step: int) -> Path:
-    return run / "snapshots" / f"step-{step}.pt"
-
-
-def snapshots(run: Path) -> dict[int, Path]:
-    """A run's snapshots by step, in order."""
-    found = {int(p.stem.removeprefix("step-")): p for p in (run / "snapshots").glob("step-*.pt")}
-    return dict(sorted(found.items()))
 
 
 def _stored(cfg: TrainConfig, out: Path) -> dict:

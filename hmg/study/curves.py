@@ -22,7 +22,7 @@ from hmg.evaluate import inference, metrics
 from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
-from hmg.learn.train import snapshots
+from hmg.learn.checkpoint import snapshots
 from hmg.study.study import PRETRAIN, Study
 from hmg.study.watch import EvaluationClock
 
