@@ -18,7 +18,7 @@ export MPLBACKEND ?= Agg
 .PHONY: all help env test data standin locomotion pretrain models ablation durability history metrics qualitative figures \
         calibrate lab \
         verify divergence \
-        bench bench-stream gpu-check lock clean clean-data
+        bench bench-levers bench-stream gpu-check lock clean clean-data
 .DELETE_ON_ERROR:
 
 all: figures
@@ -27,7 +27,7 @@ help:
 	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | history | metrics |"
 	@echo "     qualitative |"
 	@echo "     figures (all of the study) | calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
-	@echo "     committed figures) | divergence | lab (JupyterLab) | bench | lock |"
+	@echo "     committed figures) | divergence | lab (JupyterLab) | bench | bench-levers (training steps/s) | lock |"
 	@echo "     bench-stream DIRS=\"DIR ...\" [WORKERS=\"1 2 4\"] [STREAM_TMP=DIR] (window-cache build GB/s and peak RSS) |"
 	@echo "     clean | clean-data | gpu-check (the paper-scale GPT on one GPU: make gpu-check [PY=python3] [GPU_ARGS=...])"
 	@echo "variables: SCALE=smoke|default|rehearsal|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
@@ -135,8 +135,13 @@ lab: $(ENV)
 
 # Benchmarks (run alone on an idle machine): collection vs raw physics, cache vs HDF5 reading,
 # training throughput, and batched motion completion with the scale's MoCapAct-Large model.
-bench: $(NB_DIR)/03_models.ipynb
+bench: $(NB_DIR)/03_models.ipynb bench-levers
 	$(PY) -m hmg bench --data $(RUNS)/data/large --policy $(RUNS)/models/scratch-large-s0
+
+# What buys the study's training steps per second (validation interval and windows, threads, runs at once):
+# short runs of MoCapAct-Large's recipe on the scale's data (<figures>/bench_levers.*; a few minutes).
+bench-levers: $(RUNS)/data/.done
+	$(PY) -m hmg bench-levers --scale $(SCALE)
 
 # The window cache's build over whole directories of clip files (e.g. MoCapAct Small and Large): a fresh cache
 # of each in a child process, its input GB, wall s, GB/s and peak RSS, as a markdown table and a JSON line.

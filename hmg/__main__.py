@@ -26,6 +26,7 @@ VERBS = (
     bench.add_divergence,
     learn.add_model,
     bench.add_bench,
+    bench.add_bench_levers,
     bench.add_bench_stream,
     bench.add_gpu_check,
 )

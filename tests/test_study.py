@@ -233,3 +233,13 @@ def test_training_runs_give_the_same_files_one_or_two_at_a_time(tiny_runs, tmp_p
         a, b = (torch.load(r / "best.pt", weights_only=False)["model"] for r in (one, two))
         assert all(torch.equal(a[k], b[k]) for k in a)
         assert (one / "config.json").read_bytes() == (two / "config.json").read_bytes()
+
+
+def test_the_training_levers_are_measured_on_real_runs(tiny_runs, capsys):
+    paths, _ = tiny_runs
+    assert main(["bench-levers", "--scale", "smoke", "--runs", str(paths.root.parent), "--steps", "20"]) == 0
+    table = pd.read_csv(paths.root / "figures" / "bench_levers.csv")
+    assert list(table["runs at once"]) == [1, 1, 1, 1, 1, 2] and table["vs the study's"][0] == 1
+    assert (table["s per step"] > 0).all() and table.setting[1] == "validation every 20 steps"
+    assert "| setting" in capsys.readouterr().out
+    assert main(["bench-levers", "--scale", "smoke", "--steps", "0"]) == 2

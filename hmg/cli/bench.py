@@ -85,6 +85,28 @@ def add_bench(verb) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads of the training benchmark (default: 1)")
 
 
+def bench_levers(args) -> int:
+    from hmg.bench.levers import bench_levers as measure  # noqa: PLC0415
+    from hmg.study.study import open_study  # noqa: PLC0415
+
+    if args.steps < 1:
+        raise ValueError(f"--steps {args.steps}: expected >= 1")
+    print(measure(open_study(args.scale, args.runs), args.steps).to_markdown(index=False, floatfmt=".3g"))
+    return 0
+
+
+def add_bench_levers(verb) -> None:
+    """`bench-levers` and its options."""
+    p = verb(
+        bench_levers,
+        "what buys training steps per second: validation interval and windows, threads, runs at once, on the "
+        "scale's Large set (make bench; alone on an idle machine)",
+        "bench-levers",
+    )
+    common(p)
+    p.add_argument("--steps", type=int, default=200, help="steps of each measured run (default: 200)")
+
+
 def bench_stream(args) -> int:
     from hmg.bench.stream import bench_stream as measure  # noqa: PLC0415
     from hmg.bench.stream import markdown  # noqa: PLC0415
