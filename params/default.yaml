@@ -74,6 +74,7 @@ study:
 calibration:
   jobs: auto
   seeds: [100, 101, 102]
+  pretrain_seeds: [100, 101]  # fine-tuning seed 102 starts from pretraining run 100, as in the study (s mod 2)
   prompts: 2                # closed loop on the 30 training behaviours, 2 prompts each
   watch: {patience: 4, patience_share: 1.0, steps: 8000}
   stopping:

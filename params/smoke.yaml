@@ -27,6 +27,7 @@ study: {seeds: [0, 1], pretrain_seeds: [0, 1], ablation_seeds: [0], jobs: 2, tra
 calibration:
   jobs: 2
   seeds: [100, 101]
+  pretrain_seeds: [100]     # both fine-tuning seeds start from it
   prompts: 1
   watch: {patience: 2, patience_share: 1.0, steps: 40}
   stopping: [{patience: 2}, {patience: 2, patience_share: 0.5}]

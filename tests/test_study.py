@@ -25,20 +25,21 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     behaviours = len(read_split(paths.dataset("large"), "train"))
     assert (table["training episodes"] == behaviours).all()  # 1 prompt per training behaviour, no validation one
     # Pretraining and the runs from scratch train on past their best under the watch rule; the fine-tuning
-    # candidates as the study's runs do, seed s from pretraining s.
+    # candidates as the study's runs do, seed 101 from the one pretraining run, 100 (calibration.pretrain_seeds).
     scratch = json.loads((runs / "datasmall-regimescratch-s100" / "config.json").read_text())["train"]
     assert (scratch["patience_share"], scratch["steps"]) == (1.0, 40)
     tuned = json.loads((runs / "datasmall-head_first10-regimefinetune-s101" / "config.json").read_text())["train"]
     assert (tuned["seed"], tuned["head_first"], tuned["patience_share"], tuned["steps"]) == (101, 10, 0.0, 80)
-    assert (runs / "datasmall-head_first10-regimefinetune-s101" / tuned["init"]).resolve() == runs / "pretrain-s101"
+    assert (runs / "datasmall-head_first10-regimefinetune-s101" / tuned["init"]).resolve() == runs / "pretrain-s100"
+    assert not (runs / "pretrain-s101").exists()
     candidates = pd.read_csv(figures / "calibration_candidates.csv")
     assert list(candidates.seeds) == [2, 2, 2] and candidates.chosen.sum() == 1
     tuned_rows = candidates[candidates.regime == "finetune"]
     assert candidates.chosen[tuned_rows["mean length over runs (s)"].idxmax()]  # the rule: the longest mean
     stopping = pd.read_csv(figures / "calibration_stopping.csv")
-    assert list(stopping.runs) == [4, 4] and stopping.chosen.sum() <= 1  # 2 pretraining + 2 from-scratch curves
+    assert list(stopping.runs) == [3, 3] and stopping.chosen.sum() <= 1  # 1 pretraining + 2 from-scratch curves
     per_run = pd.read_csv(figures / "calibration_stopping_runs.csv")
-    assert len(per_run) == 8 and (per_run.dropna().stop <= 40).all()
+    assert len(per_run) == 6 and (per_run.dropna().stop <= 40).all()
     assert (figures / "calibration.png").exists() and (figures / "calibration_stopping.png").exists()
 
 

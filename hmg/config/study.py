@@ -172,8 +172,10 @@ class CalibrationConfig:
     """Candidates, one training run per seed each: a regime, a data set, and TrainConfig overrides (lr, freeze,
     head_first, ...); fine-tuning points start from the calibration's own pretraining run of their seed."""
     seeds: tuple[int, ...] = (100,)
-    """Training seeds of every point and of the calibration's pretraining: ones that the study does not use, so
-    that nothing is chosen on its runs."""
+    """Training seeds of every point: ones that the study does not use, so that nothing is chosen on its runs."""
+    pretrain_seeds: tuple[int, ...] = ()
+    """The calibration's pretraining runs (empty: one per seed); fine-tuning seed seeds[i] starts from
+    pretrain_seeds[i mod their number], as HMG's seeds do in the study."""
     watch: dict = dataclasses.field(default_factory=dict)
     """TrainConfig overrides (patience, patience_share, steps) under which the calibration's pretraining and
     from-scratch runs train on past their best, so that the candidate stopping rules can be replayed on their
@@ -189,6 +191,7 @@ class CalibrationConfig:
             *at_least(self, 1, "prompts"),
             *counts(self, "jobs"),
             (len(self.seeds) > 0 and distinct(self.seeds), f"seeds: {self.seeds}, expected distinct seeds"),
+            (distinct(self.pretrain_seeds), f"pretrain_seeds: {self.pretrain_seeds}, expected distinct seeds"),
             (0 < self.tolerance < 1, f"tolerance: {self.tolerance}, expected a share in (0, 1)"),
         )
         for i, point in enumerate(self.points):

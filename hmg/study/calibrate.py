@@ -5,10 +5,11 @@
 Every point of `params/<scale>.yaml` calibration.points is a candidate: the scale's train parameters for its
 regime and data, then the point's own (lr, freeze, head_first, ...), trained once per calibration seed (seeds
 the study does not use), `calibration.jobs` at a time, beside the calibration's own pretraining runs, which the
-fine-tuning points start from (seed s from pretraining s). The pretraining runs and the runs from scratch train
-under `calibration.watch`, a patience generous enough that they go on well past their best, so that their
-validation curves show what each candidate stopping rule (`calibration.stopping`) would have done; the
-fine-tuning candidates train under the scale's own rule, as the study's runs do:
+fine-tuning points start from (seed seeds[i] from pretraining run pretrain_seeds[i mod their number]). The
+pretraining runs and the runs from scratch train under `calibration.watch`, a patience generous enough that they
+go on well past their best, so that their validation curves show what each candidate stopping rule
+(`calibration.stopping`) would have done; the fine-tuning candidates train under the scale's own rule, as the
+study's runs do:
 
 - `calibration_stopping.*`: each rule replayed on every curve (hmg.learn.stopping.replay): where it stops, and
   by how much the best validation MSE fell when the run went on for half as many steps again. The rule chosen
@@ -51,9 +52,16 @@ def run_dir(study: Study, point: dict, seed: int):
     return study.paths.calibration / f"{name}-s{seed}"
 
 
+def pretraining_seed(study: Study, seed: int) -> int:
+    """The calibration pretraining run that fine-tuning seed `seed` starts from."""
+    section = study.params.calibration
+    runs = section.pretrain_seeds or section.seeds
+    return runs[section.seeds.index(seed) % len(runs)]
+
+
 def train_point(study: Study, point: dict, seed: int) -> dict:
     """One candidate's run at one calibration seed: the study's recipe for its regime and data, then the
-    point's own settings, then the watch rule; a fine-tuning point starts from the pretraining of its seed."""
+    point's own settings, then the watch rule; a fine-tuning point starts from its seed's pretraining_seed."""
     out = run_dir(study, point, seed)
     watch = study.params.calibration.watch if point["regime"] != "finetune" else {}
     if point == PRETRAINING:
@@ -61,7 +69,7 @@ def train_point(study: Study, point: dict, seed: int) -> dict:
     spec = ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
     extra = watch | {k: v for k, v in point.items() if k not in ("regime", "data", "fraction")}
     if spec.regime == "finetune":
-        extra["init"] = str(run_dir(study, PRETRAINING, seed))
+        extra["init"] = str(run_dir(study, PRETRAINING, pretraining_seed(study, seed)))
     return train(study.train_config(spec, seed, **extra), out, study.paths, progress=False)
 
 
@@ -73,7 +81,8 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     first = [PRETRAINING] * bool(tuned) + [p for p in section.points if p not in tuned]
     # The longest runs first (pretraining, then the runs on Large), so that the last minutes are not one run alone.
     first.sort(key=lambda p: (p["regime"] != "pretrain", p["data"] != "large"))
-    runs = [(p, s) for p in first for s in section.seeds]
+    pretraining = section.pretrain_seeds or section.seeds
+    runs = [(p, s) for p in first for s in (pretraining if p == PRETRAINING else section.seeds)]
     in_parallel(train_point, [(study, p, s) for p, s in runs], section.jobs, "calibration runs", progress)
     if section.stopping:  # the curves: pretraining and the runs from scratch, trained on past their best
         stopping_table(study, runs)
