@@ -14,9 +14,11 @@ def test_a_step_records_its_time_and_the_next_make_counts_down_from_it(tmp_path,
     figures, notebooks = tmp_path / "figures", tmp_path / "notebooks"
     notebooks.mkdir()
     line = progress.start("03_models", figures, notebooks)
-    assert "make: 03_models starts" in line and "no time yet for 03_models, 04_dataset_size" in line
+    assert line == "make: 03_models starts; no estimate for the whole make yet: no step has a time from an earlier make"
     assert progress.done("03_models", figures, notebooks) >= 0
     assert list(pd.read_csv(figures / "make_times.csv").step) == ["03_models"]
+    line = progress.start("02_pretrain", figures, notebooks)  # 03's time known, the others' not: a lower bound
+    assert "the whole make at least 0 min left" in line and "no time yet for 02_pretrain, 04_dataset_size" in line
     # The last make's times: data 10 min, 03 60 min, 04 30 min, the others 5 min each.
     times = {"data": 600, "03_models": 3600, "04_dataset_size": 1800} | {
         s: 300 for s in progress.steps() if s.startswith(("01", "02", "05", "06", "07", "08"))

@@ -68,8 +68,11 @@ def _ran_since(executed: Path, when: float) -> bool:
 
 def remaining(plan: dict, now: float) -> str:
     """The whole make's time left, in words."""
+    if plan["expected_s"] is None and not plan["after_s"]:
+        return "no estimate for the whole make yet: no step has a time from an earlier make"
     own = max((plan["expected_s"] or 0.0) - (now - plan["started"]), 0.0)
-    line = f"the whole make about {(own + plan['after_s']) / 60:.0f} min left (the last make's step times)"
+    minutes = f"{'at least' if plan['unknown'] else 'about'} {(own + plan['after_s']) / 60:.0f} min"
+    line = f"the whole make {minutes} left (the last make's step times)"
     return line + (f"; no time yet for {', '.join(plan['unknown'])}" if plan["unknown"] else "")
 
 
