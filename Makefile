@@ -114,7 +114,7 @@ locomotion: $(ENV)
 	$(PY) -m hmg locomotion --scale $(SCALE) --expert force_aware
 	$(PY) -m hmg locomotion --scale $(SCALE) --families side_step --expert plain
 
-# The sweep that chose the scale's training recipe and its budget N (figures/calibration*.*; finished runs are reused).
+# The sweep that chose the scale's stopping rule and fine-tuning recipe (figures/calibration*.*; finished runs are reused).
 calibrate: $(RUNS)/data/.done
 	$(PY) -m hmg calibrate --scale $(SCALE)
 

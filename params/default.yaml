@@ -67,10 +67,10 @@ study:
   context_cuts: [1, 4, 16]
   reduced_observations: no_activation
   history_dropout: 0.5
-# make calibrate (figures/calibration*.md): every candidate at three seeds that the study does not use, each run
-# trained on past its best (it waits as many steps again as it took to its best) so that the candidate stopping
-# rules can be replayed on its validation curve; the rules and the choices were fixed before the runs
-# (docs/decision-log.md, 2026-12-23).
+# make calibrate (figures/calibration*.md): every candidate at three seeds that the study does not use; the
+# pretraining runs and the runs from scratch trained on past their best (they wait as many steps again as they
+# took to their best) so that the candidate stopping rules can be replayed on their validation curves; the
+# rules and the choices were fixed before the runs (docs/decision-log.md, 2026-12-23).
 calibration:
   jobs: auto
   seeds: [100, 101, 102]
