@@ -84,10 +84,9 @@ calibration:
     - {patience: 4, patience_share: 0.5}
   tolerance: 0.03
   points:
-    - {regime: scratch, data: large}                 # MoCapAct-Large
-    - {regime: scratch, data: small}                 # MoCapAct-Small
-    - {regime: finetune, data: small, lr: 1.0e-3}    # full fine-tuning at three rates
+    - {regime: scratch, data: large, seeds: [100, 101]}  # MoCapAct-Large: two curves for the stopping rule
+    - {regime: scratch, data: small, seeds: [100, 101]}  # MoCapAct-Small
+    - {regime: finetune, data: small, lr: 1.0e-3}    # full fine-tuning at two rates
     - {regime: finetune, data: small, lr: 3.0e-4}
-    - {regime: finetune, data: small, lr: 1.0e-4}
     - {regime: finetune, data: small, freeze: trunk} # the new head alone
     - {regime: finetune, data: small, head_first: 200}  # LP-FT: the head, then everything

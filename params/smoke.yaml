@@ -32,6 +32,6 @@ calibration:
   watch: {patience: 2, patience_share: 1.0, steps: 40}
   stopping: [{patience: 2}, {patience: 2, patience_share: 0.5}]
   points:
-    - {regime: scratch, data: small}
+    - {regime: scratch, data: small, seeds: [100]}  # a point's own seeds
     - {regime: finetune, data: small, lr: 3.0e-4}
     - {regime: finetune, data: small, head_first: 10}

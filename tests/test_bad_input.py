@@ -194,6 +194,11 @@ PARAMS_CASES = [
     ("unknown study key", _with("study", "sedes", [0]), ["study: unknown key 'sedes'"]),
     ("calibration point", _with("calibration", "points", [{"regime": "scratch"}]), ["points[0]", "data set"]),
     (
+        "calibration point seeds",
+        _with("calibration", "points", [{"regime": "scratch", "data": "small", "seeds": [3, 3]}]),
+        ["points[0]: seeds: [3, 3]", "distinct seeds"],
+    ),
+    (
         "calibration value",
         _with("calibration", "points", [{"regime": "scratch", "data": "small", "lr": "x"}]),
         ["calibration: points[0]: lr: 'x'"],

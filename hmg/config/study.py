@@ -170,7 +170,8 @@ class CalibrationConfig:
     """Episodes per training behaviour, run and point (the closed-loop criterion)."""
     points: tuple[dict, ...] = ()
     """Candidates, one training run per seed each: a regime, a data set, and TrainConfig overrides (lr, freeze,
-    head_first, ...); fine-tuning points start from the calibration's own pretraining run of their seed."""
+    head_first, ...), and optionally their own `seeds`; fine-tuning points start from the calibration's own
+    pretraining run of their seed."""
     seeds: tuple[int, ...] = (100,)
     """Training seeds of every point: ones that the study does not use, so that nothing is chosen on its runs."""
     pretrain_seeds: tuple[int, ...] = ()
@@ -196,7 +197,14 @@ class CalibrationConfig:
         )
         for i, point in enumerate(self.points):
             require(({"regime", "data"} <= set(point), f"points[{i}]: {point}, expected a regime and a data set"))
-            check_section(TrainConfig, point, f"points[{i}]")
+            seeds = point.get("seeds", self.seeds)
+            require(
+                (
+                    isinstance(seeds, (list, tuple)) and len(seeds) > 0 and distinct(tuple(seeds)),
+                    f"points[{i}]: seeds: {seeds!r}, expected distinct seeds",
+                )
+            )
+            check_section(TrainConfig, {k: v for k, v in point.items() if k != "seeds"}, f"points[{i}]")
         check_section(TrainConfig, self.watch, "watch")
         for i, rule in enumerate(self.stopping):
             require(

@@ -43,7 +43,16 @@ PRETRAINING = {"regime": "pretrain", "data": "large"}
 
 
 def point_name(point: dict) -> str:
-    return "-".join(f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in sorted(point.items()))
+    own = sorted((k, v) for k, v in point.items() if k != "seeds")
+    return "-".join(f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in own)
+
+
+def seeds_of(study: Study, point: dict) -> tuple[int, ...]:
+    """A point's calibration seeds: its own `seeds`, else calibration.seeds (pretraining: pretrain_seeds)."""
+    section = study.params.calibration
+    if point == PRETRAINING:
+        return section.pretrain_seeds or section.seeds
+    return tuple(point.get("seeds", section.seeds))
 
 
 def run_dir(study: Study, point: dict, seed: int):
@@ -67,7 +76,7 @@ def train_point(study: Study, point: dict, seed: int) -> dict:
     if point == PRETRAINING:
         return train(study.train_config(PRETRAIN, seed, **watch), out, study.paths, progress=False)
     spec = ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
-    extra = watch | {k: v for k, v in point.items() if k not in ("regime", "data", "fraction")}
+    extra = watch | {k: v for k, v in point.items() if k not in ("regime", "data", "fraction", "seeds")}
     if spec.regime == "finetune":
         extra["init"] = str(run_dir(study, PRETRAINING, pretraining_seed(study, seed)))
     return train(study.train_config(spec, seed, **extra), out, study.paths, progress=False)
@@ -81,12 +90,11 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     first = [PRETRAINING] * bool(tuned) + [p for p in section.points if p not in tuned]
     # The longest runs first (pretraining, then the runs on Large), so that the last minutes are not one run alone.
     first.sort(key=lambda p: (p["regime"] != "pretrain", p["data"] != "large"))
-    pretraining = section.pretrain_seeds or section.seeds
-    runs = [(p, s) for p in first for s in (pretraining if p == PRETRAINING else section.seeds)]
+    runs = [(p, s) for p in first for s in seeds_of(study, p)]
     in_parallel(train_point, [(study, p, s) for p, s in runs], section.jobs, "calibration runs", progress)
     if section.stopping:  # the curves: pretraining and the runs from scratch, trained on past their best
         stopping_table(study, runs)
-    later = [(study, p, s) for p in tuned for s in section.seeds]
+    later = [(study, p, s) for p in tuned for s in seeds_of(study, p)]
     in_parallel(train_point, later, section.jobs, "fine-tuning points", progress)
     runs += [(p, s) for _, p, s in later]
     return candidates_table(study, [(p, s) for p, s in runs if p != PRETRAINING])
@@ -104,7 +112,9 @@ def _label(point: dict) -> str:
     if point == PRETRAINING:
         return "pretraining"
     own = [
-        f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}" for k, v in point.items() if k not in ("regime", "data")
+        f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
+        for k, v in point.items()
+        if k not in ("regime", "data", "seeds")
     ]
     return f"{point['regime']} on {point['data']}" + (f" ({', '.join(own)})" if own else "")
 
@@ -146,7 +156,8 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
         paths.figures,
         "calibration",
         f"Calibration runs, scale `{study.scale}` (`make calibrate`), seeds {seeds} (the study uses none of them), "
-        f"each trained on past its best ({_watch(section.watch)}; its best checkpoint is the one measured): offline "
+        f"the runs from scratch trained on past their best ({_watch(section.watch)}), the fine-tuning candidates "
+        "under the scale's own rule, each run's best checkpoint measured: offline "
         "validation MSE of the normalised target, and motion completion on the training behaviours "
         f"({protocol.episodes_per_clip} prompts each, {cap:g}-s cap), the criterion that chooses the fine-tuning "
         "recipe. The paper: lr 3e-6 from scratch and 3e-7 to fine-tune (57 M parameters, constant, no warm-up).",
