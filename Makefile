@@ -1,5 +1,6 @@
 # hmg: every expensive step is a file target, so nothing reruns needlessly.
 #   make                 the environment, then the default study: every figure and table (make figures)
+#   make extras          the study with the analyses beyond the paper's (the default scale leaves them out)
 #   make test            lint, format check and the test suite (it also executes every notebook at smoke scale)
 #   make figures SCALE=smoke|default|rehearsal|paper [SEEDS=0,1,2] [MOCAPACT=DIR]
 #   make help            all targets
@@ -16,6 +17,7 @@ export MUJOCO_GL ?= egl
 export MPLBACKEND ?= Agg
 
 .PHONY: all help env test data standin locomotion pretrain models ablation durability history metrics qualitative figures \
+        extras \
         calibrate lab \
         verify divergence \
         bench bench-levers bench-stream gpu-check lock clean clean-data
@@ -26,11 +28,12 @@ all: figures
 help:
 	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | history | metrics |"
 	@echo "     qualitative |"
-	@echo "     figures (all of the study) | calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
+	@echo "     figures (the study) | extras (the study with the analyses beyond the paper's) | calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
 	@echo "     committed figures) | divergence | lab (JupyterLab) | bench | bench-levers (training steps/s) | lock |"
 	@echo "     bench-stream DIRS=\"DIR ...\" [WORKERS=\"1 2 4\"] [STREAM_TMP=DIR] (window-cache build GB/s and peak RSS) |"
 	@echo "     clean | clean-data | gpu-check (the paper-scale GPT on one GPU: make gpu-check [PY=python3] [GPU_ARGS=...])"
-	@echo "variables: SCALE=smoke|default|rehearsal|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale)"
+	@echo "variables: SCALE=smoke|default|rehearsal|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale),"
+	@echo "     EXTRAS=1 (the analyses beyond the paper's; now '$(EXTRAS)')"
 
 env: $(ENV)
 $(ENV): environment.lock pyproject.toml
@@ -71,18 +74,28 @@ endif
 # runs/<scale>/notebooks/; its steps reuse what earlier runs left (finished training runs, saved
 # evaluation records), so a second `make figures` reruns nothing. A copy to read goes beside the figures
 # (figures/notebooks/ for the default scale, committed: `python -m hmg publish`).
+# The analyses beyond the paper's (the history study, the memoryless GPT, IDM-Large, the scaling curve's other
+# sizes from scratch) run where EXTRAS is set: by default where the scale's study.extras is (not the default
+# scale); `make extras` runs the whole study with them, on the same runs. A change of EXTRAS reruns the notebooks
+# (their stamp), which reuse every finished run and saved evaluation.
 NB_DIR    := $(RUNS)/notebooks
-NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability 06_history 07_metrics 08_qualitative
+EXTRAS    ?= $(if $(shell grep -E '^ +extras: *false' params/$(SCALE).yaml),,1)
+NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability $(if $(EXTRAS),06_history) 07_metrics \
+             08_qualitative
+MODE      := $(NB_DIR)/.extras-$(if $(EXTRAS),on,off)
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
-NB_PARAMS  = -p scale $(SCALE) -p progress False $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
+NB_PARAMS  = -p scale $(SCALE) -p progress False -p extras $(if $(EXTRAS),True,False) \
+             $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
 # The notebooks run on every module but the command line, the benchmarks, the recipe sweep, the rerun check and
 # the publishing of executed notebooks.
 NB_SRC    := $(filter-out hmg/__main__.py hmg/cli/% hmg/bench/% hmg/study/calibrate.py hmg/study/verify.py \
                           hmg/study/publish.py,$(wildcard hmg/*.py hmg/*/*.py))
-$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
+$(MODE):
+	@mkdir -p $(@D) && rm -f $(NB_DIR)/.extras-* && touch $@
+$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) $(MODE) | $(ENV)
 	@mkdir -p $(@D)
-	$(PY) -m hmg progress start $* --scale $(SCALE)
+	$(PY) -m hmg progress start $* --scale $(SCALE) --steps data $(NOTEBOOKS)
 	HMG_MAKE_PLAN=$(@D)/.make_plan.json $(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) \
 	    && mv $(@D)/.$*.tmp.ipynb $@ || { rm -f $(@D)/.$*.tmp.ipynb; exit 1; }
 	$(PY) -m hmg progress done $* --scale $(SCALE)
@@ -93,7 +106,8 @@ $(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb
 $(NB_DIR)/04_dataset_size.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/05_durability.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/06_history.ipynb: $(NB_DIR)/03_models.ipynb
-$(NB_DIR)/07_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb $(NB_DIR)/06_history.ipynb
+$(NB_DIR)/07_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb \
+                            $(if $(EXTRAS),$(NB_DIR)/06_history.ipynb)
 $(NB_DIR)/08_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
 
 pretrain:    $(NB_DIR)/02_pretrain.ipynb
@@ -104,6 +118,8 @@ history:     $(NB_DIR)/06_history.ipynb
 metrics:     $(NB_DIR)/07_metrics.ipynb
 qualitative: $(NB_DIR)/08_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
+extras:
+	$(MAKE) figures EXTRAS=1
 
 # Every locomotion family with the stepping expert it ships with, measured without writing a dataset
 # (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships);

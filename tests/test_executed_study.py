@@ -18,9 +18,10 @@ def _code(nb: dict) -> list[str]:
     return ["".join(c["source"]) for c in cells]
 
 
-# The history study's template gained its models table (models_history.*) after the committed study ran; the
-# next `make figures` publishes its twin, and this mark then fails (strict) until it is removed.
-STALE = {"06_history": "figures/ predates the models_history step of the template; make figures republishes it"}
+# The templates gained the `extras` parameter (the analyses beyond the paper's) and the history study its models
+# table after the committed study ran; the next `make figures` republishes the twins, and this mark then fails
+# (strict) until it is removed.
+STALE = {t.stem: "figures/ predates the templates' extras parameter; make figures republishes it" for t in TEMPLATES}
 PARAMS = [
     pytest.param(t, marks=pytest.mark.xfail(reason=STALE[t.stem], strict=True)) if t.stem in STALE else t
     for t in TEMPLATES

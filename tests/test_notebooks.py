@@ -14,7 +14,7 @@ from hmg.study.claims import COLUMNS, VERDICT_WORDS
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
-DECLARED = {"scale", "runs", "seeds", "progress"}
+DECLARED = {"scale", "runs", "seeds", "progress", "extras"}
 
 
 def parameters_cell(path):
@@ -200,6 +200,32 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
     for row in rival_claims.itertuples():
         if row.protocol != "continuation" and premise[(row.protocol, row.split)] != "supported":
             assert row.verdict == "untestable", row
+    # The paper's analyses alone (the default scale's make): the same runs and records, no extras.
+    for path in NOTEBOOKS:
+        if path.stem in ("01_data", "02_pretrain", "08_qualitative"):
+            continue
+        run = lambda: papermill.execute_notebook(  # noqa: E731
+            str(path),
+            str(tmp_path / "executed" / f"paper-{path.name}"),
+            kernel_name="python3",
+            progress_bar=False,
+            parameters={"scale": "smoke", "runs": str(runs), "progress": False, "extras": False},
+            execution_timeout=600,
+        )
+        if path.stem == "06_history":
+            with pytest.raises(papermill.PapermillExecutionError, match="make extras"):
+                run()
+        else:
+            run()
+    report = (figures / "REPORT.md").read_text()
+    assert "## Beyond the paper (`make extras`)" in report and "## Does the history help" not in report
+    assert "## The rival" not in report and "Memoryless-Large" not in pd.read_csv(figures / "models.csv").model.values
+    assert set(pd.read_csv(figures / "models_scaling.csv").model) == {
+        "pretrain", "MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG"
+    }  # fmt: skip
+    claims = pd.read_csv(figures / "claims.csv")
+    assert {"premise", "data_efficiency", "as_long_as_large"} <= set(claims.claim)
+    assert not {"context_matters", "copycat", "pseudo_labels_vs_pretraining"} & set(claims.claim)
     with pytest.raises(papermill.PapermillExecutionError):  # a bad scale stops the notebook
         papermill.execute_notebook(
             str(NOTEBOOKS[0]),

@@ -38,6 +38,9 @@ def test_a_step_records_its_time_and_the_next_make_counts_down_from_it(tmp_path,
     monkeypatch.delenv(progress.PLAN)
     say("evaluation")
     assert "whole make" not in capsys.readouterr().out  # outside a make: the line alone
+    without_history = [s for s in progress.steps() if s != "06_history"]  # a make without the extras
+    progress.start("03_models", figures, notebooks, without_history)
+    assert json.loads(progress.plan_path(notebooks).read_text())["after_s"] == 1800 + 3 * 300
 
 
 def test_a_step_that_ran_since_the_plan_is_not_counted_and_unknown_steps_are_named(tmp_path):

@@ -1,6 +1,7 @@
 """The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -10,9 +11,10 @@ from hmg.__main__ import main
 from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.mocapact.dataset import read_split
 from hmg.paths import RunPaths
-from hmg.study import ModelSpec, Study
+from hmg.study import MAIN, ModelSpec, Study
 from hmg.study.claims import Claims
-from hmg.study.scaling import crossing, protocols
+from hmg.study.history import history_names
+from hmg.study.scaling import crossing, protocols, scaling_names
 
 
 def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
@@ -55,6 +57,22 @@ def test_sizes_of_the_scaling_curve_are_nested_shares_of_small_or_large():
     assert [s.rollouts_of(s.models[n]) for n in s.scaling_names("scratch")] == [2, 4, 10, 40]
     with pytest.raises(ValueError, match="41 rollouts per snippet, expected 1 to Large's 40"):
         s.sized("scratch", 41)
+
+
+def test_without_extras_the_study_is_the_papers_analyses():
+    study = StudyConfig(scaling_rollouts=(2, 4, 10, 40), finetune_rollouts=(1, 2, 4), context_lengths=(1, 8, 32))
+    data = DataConfig(small_rollouts=2, large_rollouts=20)
+    full = Study(Params("default", study=study, data=data), RunPaths.for_scale("x"))
+    paper = Study(Params("default", study=replace(study, extras=False), data=data), RunPaths.for_scale("x"))
+    assert full.compared_models() == [*MAIN, "Memoryless-Large", "IDM-Large"]
+    assert paper.compared_models() == list(MAIN)
+    assert paper.scaling_names("scratch") == ["MoCapAct-Small", "MoCapAct-Large"]
+    assert paper.scaling_names("finetune") == full.scaling_names("finetune") == ["HMG-quarter", "HMG-half", "HMG"]
+    assert scaling_names(paper) == ["MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG"]
+    assert history_names(paper) == [] and "Context-8" in history_names(full)
+    full.require_extras("06_history")
+    with pytest.raises(ValueError, match=r"06_history: an analysis beyond the paper's.*`make extras`"):
+        paper.require_extras("06_history")
 
 
 def test_the_scaling_curve_takes_the_stress_protocol_only_where_the_scale_asks():

@@ -85,7 +85,7 @@ def progress(args) -> int:
     paths = RunPaths.for_scale(params.scale, args.runs)
     paths.notebooks.mkdir(parents=True, exist_ok=True)
     if args.action == "start":
-        print(make_progress.start(args.step, paths.figures, paths.notebooks), flush=True)
+        print(make_progress.start(args.step, paths.figures, paths.notebooks, args.steps), flush=True)
     else:
         seconds = make_progress.done(args.step, paths.figures, paths.notebooks)
         print(f"make: {args.step} took {seconds / 60:.1f} min")
@@ -103,4 +103,7 @@ def add_progress(verb) -> None:
         "action", choices=("start", "done"), help="the step starts (write its plan) or ends (record its time)"
     )
     p.add_argument("step", help="data or a notebook's name (03_models)")
+    p.add_argument(
+        "--steps", nargs="+", default=None, help="the make's steps in order (default: data and every notebook)"
+    )
     common(p, quiet=False)

@@ -110,6 +110,11 @@ class StudyConfig:
     history_dropout: float = 0.0
     """The remedy against copying the past: MoCapAct-Large trained with this history dropout
     (`History-dropout-Large`); 0: none."""
+    extras: bool = True
+    """The analyses that the paper does not make: the history study (the memoryless GPT, the context curve,
+    the reduced observation set, history dropout), the rival IDM-Large, and the scaling curve's from-scratch
+    sizes other than Small and Large. False: the paper's analyses alone (the default scale's `make`;
+    `make extras` runs the study with them)."""
     scaling_stress: bool = True
     """Every size of the scaling curve through the stress protocol too (False: the curve on the paper's
     protocol alone; the stress protocol still runs on the models that the claims compare)."""

@@ -29,7 +29,7 @@ from hmg.study.pseudo import idm_table
 from hmg.study.qualitative import qualitative_figure, qualitative_groups
 from hmg.study.report import write_report
 from hmg.study.scaling import data_worth, scaling_names, scaling_table
-from hmg.study.study import MAIN, MODELS, PRETRAIN, ModelSpec, Study, open_study
+from hmg.study.study import MAIN, MODELS, PRETRAIN, RIVAL, ModelSpec, Study, open_study
 from hmg.study.training import (
     learning_curves_figure,
     models_table,
@@ -42,6 +42,7 @@ from hmg.study.training import (
 __all__ = [
     "CURVE_MODELS",
     "MAIN",
+    "RIVAL",
     "MODELS",
     "PRETRAIN",
     "ModelSpec",

@@ -44,9 +44,10 @@ def plan_path(notebooks: Path) -> Path:
     return notebooks / ".make_plan.json"
 
 
-def start(step: str, figures: Path, notebooks: Path) -> str:
-    """Write the plan of `step`, starting now; one line with the estimate for the whole make."""
-    order, times, now = steps(), last_times(figures), time.time()
+def start(step: str, figures: Path, notebooks: Path, order: list[str] | None = None) -> str:
+    """Write the plan of `step`, starting now, among the make's steps `order` (default: steps()); one line
+    with the estimate for the whole make."""
+    order, times, now = order or steps(), last_times(figures), time.time()
     if step not in order:
         raise ValueError(f"step {step!r}: expected one of {', '.join(order)}")
     later = order[order.index(step) + 1 :]

@@ -28,7 +28,10 @@ OFFLINE_MODELS = ("MoCapAct-Small", "HMG", "MoCapAct-Large", RIVAL)
 def idm_table(study: Study, seeds=None) -> pd.DataFrame:
     """`idm.*`: the IDM's action error on Small's validation split (where it stopped), on Large's validation
     split and on the labels it wrote (Large's training split, against the expert's actions), beside the GPTs'
-    validation MSE at the last position on fixed windows of Large's validation split (mean over seeds)."""
+    validation MSE at the last position on fixed windows of Large's validation split (mean over seeds). None
+    where the study leaves the rival out (study.extras)."""
+    if RIVAL not in study.compared_models():
+        return None
     paths, run = study.paths, study.paths.models / IDM_RUN
     record = train_idm(idm_config(study), paths.dataset("small"), paths.cache, run, progress=False)
     idm = load_idm(run)

@@ -55,6 +55,10 @@ class _Inputs:
         path = self.study.figures / f"{name}.md"
         return path.read_text() if path.exists() else ""
 
+    def extras(self, *names: str) -> dict[str, str]:
+        """The tables of the analyses beyond the paper's, where this run made them (study.extras)."""
+        return {n: self.read(n) for n in names} if self.study.config.extras else {}
+
     @property
     def scores_compare(self) -> bool:
         return self.scores is not None and {"HMG", "MoCapAct-Large"} <= set(self.scores["model"])
@@ -79,8 +83,9 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         *_curves(x, claims),
         *_stress_protocol(x, claims),
         *_prediction_scores(x),
-        *history.report_section(x.study, claims, {n: x.read(n) for n in ("context", "copycat")}),
-        *pseudo.report_section(x.study, claims, x.records, {"idm": x.read("idm")}),
+        *history.report_section(x.study, claims, x.extras("context", "copycat")),
+        *pseudo.report_section(x.study, claims, x.records, x.extras("idm")),
+        *_opt_in(x),
         "## The paper's claims, and ours",
         "",
         "The replicate is the training run: p is the run-level test's (`test`: the permutation of run labels over "
@@ -104,6 +109,22 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
     text = "\n".join(lines)
     write_text(study.figures / "REPORT.md", text)
     return text
+
+
+def _opt_in(x: _Inputs) -> list[str]:
+    """Without study.extras: where the analyses beyond the paper's are."""
+    if x.study.config.extras:
+        return []
+    return [
+        "## Beyond the paper (`make extras`)",
+        "",
+        "This run made the paper's analyses alone (`study.extras: false`). The history study (the memoryless "
+        "GPT, the context curve, the reduced observation set, history dropout), the rival IDM-Large and the "
+        "scaling curve's other sizes from scratch, with their claims, come from `make extras`, which runs the "
+        "whole study on the same runs (`figures/notebooks/06_history.ipynb`, `context.md`, `copycat.md`, "
+        "`idm.md`, `scaling.md`).",
+        "",
+    ]
 
 
 def _claims_markdown(claims: pd.DataFrame) -> str:

@@ -148,10 +148,25 @@ class Study:
         return _files_rollouts(self.paths.dataset(name).resolve())
 
     def scaling_names(self, regime: str) -> list[str]:
-        """The scaling curve's models of a regime, smallest set first."""
+        """The scaling curve's models of a regime, smallest set first (without study.extras, from scratch
+        only MoCapAct-Small and MoCapAct-Large, the paper's)."""
         sizes = self.config.scaling_rollouts if regime == "scratch" else self.config.finetune_rollouts
         by_spec = {spec: name for name, spec in self.models.items()}
-        return [by_spec[self.sized(regime, r)] for r in sorted(sizes)]
+        names = [by_spec[self.sized(regime, r)] for r in sorted(sizes)]
+        return names if self.config.extras or regime != "scratch" else [n for n in names if n in MAIN]
+
+    def require_extras(self, step: str) -> None:
+        """Refuse a step that belongs to the analyses beyond the paper's where this study leaves them out."""
+        if not self.config.extras:
+            raise ValueError(
+                f"{step}: an analysis beyond the paper's, which scale {self.scale!r} leaves out (study.extras: "
+                "false): run it with `make extras`, or with the notebook parameter extras=True"
+            )
+
+    def compared_models(self) -> list[str]:
+        """The models that the episode-length, stress and metric tables compare: HMG and the two baselines,
+        and with study.extras the memoryless GPT and the rival IDM-Large."""
+        return [*MAIN, *(("Memoryless-Large", RIVAL) if self.config.extras else ())]
 
     def release_episodes(self, clips, cfg: RolloutConfig, whole: bool = False) -> dict:
         """`evaluate`'s plan on linked MoCapAct data (`plan_release`: MoCapAct's clip experts or replayed
@@ -255,11 +270,16 @@ class Study:
         return clip_frames(data_dir, [c for split in splits for c in read_split(data_dir, split)])
 
 
-def open_study(scale: str, runs: str | None = None) -> Study:
-    """The study of a scale (or of a params file), its runs under `runs` (default: runs/)."""
+def open_study(scale: str, runs: str | None = None, extras: bool | None = None) -> Study:
+    """The study of a scale (or of a params file), its runs under `runs` (default: runs/); `extras` overrides
+    the scale's study.extras (the analyses beyond the paper's)."""
     if runs is not None and not isinstance(runs, (str, Path)):
         raise ValueError(f"runs: {runs!r}, expected a directory (None: runs/)")
+    if extras is not None and not isinstance(extras, bool):
+        raise ValueError(f"extras: {extras!r}, expected True, False or None (the scale's study.extras)")
     params = load_params(scale)
+    if extras is not None:
+        params = replace(params, study=replace(params.study, extras=extras))
     paths = RunPaths.for_scale(params.scale, runs)
     reclaim_temporaries(paths.root, recursive=True)  # what a killed run left, before anything reads the tree
     return Study(params, paths)
