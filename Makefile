@@ -82,7 +82,7 @@ NB_DIR    := $(RUNS)/notebooks
 EXTRAS    ?= $(if $(shell grep -E '^ +extras: *false' params/$(SCALE).yaml),,1)
 NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability $(if $(EXTRAS),06_history) 07_metrics \
              08_qualitative
-MODE      := $(NB_DIR)/.extras-$(if $(EXTRAS),on,off)
+MODE      := $(RUNS)/.extras-$(if $(EXTRAS),on,off)
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
 NB_PARAMS  = -p scale $(SCALE) -p progress False -p extras $(if $(EXTRAS),True,False) \
@@ -92,7 +92,7 @@ NB_PARAMS  = -p scale $(SCALE) -p progress False -p extras $(if $(EXTRAS),True,F
 NB_SRC    := $(filter-out hmg/__main__.py hmg/cli/% hmg/bench/% hmg/study/calibrate.py hmg/study/verify.py \
                           hmg/study/publish.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(MODE):
-	@mkdir -p $(@D) && rm -f $(NB_DIR)/.extras-* && touch $@
+	@mkdir -p $(@D) && rm -f $(RUNS)/.extras-* && touch $@
 $(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) $(MODE) | $(ENV)
 	@mkdir -p $(@D)
 	$(PY) -m hmg progress start $* --scale $(SCALE) --steps data $(NOTEBOOKS)
