@@ -88,7 +88,7 @@ calibration:
   tolerance: 0.03
   points:
     - {regime: scratch, data: large, seeds: [100, 101]}  # MoCapAct-Large: two curves for the stopping rule
-    - {regime: scratch, data: small, seeds: [100, 101]}  # MoCapAct-Small
+    # (MoCapAct-Small's two curves were cut when the session ran short: docs/decision-log.md)
     - {regime: finetune, data: small, lr: 1.0e-3}    # full fine-tuning at two rates
     - {regime: finetune, data: small, lr: 3.0e-4}
     - {regime: finetune, data: small, freeze: trunk} # the new head alone

@@ -257,8 +257,8 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame:
         summary,
         paths.figures,
         "calibration_stopping",
-        f"The stopping rule, scale `{study.scale}` (`make calibrate`, seeds {', '.join(map(str, section.seeds))}): "
-        f"each candidate replayed on the validation curves of {len(curves)} calibration runs trained on past their "
+        f"The stopping rule, scale `{study.scale}` (`make calibrate`): each candidate replayed on the validation "
+        f"curves of {len(curves)} calibration runs ({_curve_list(curves)}) trained on past their "
         f"best ({_watch(section.watch)}). The check: continued for half as many steps again, a run stopped by the "
         f"rule finds a best validation MSE at most {section.tolerance:.0%} lower (`gain`). Chosen (fixed before the "
         "runs): the fewest steps in all among the rules that stop every run and pass every check"
@@ -274,6 +274,13 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame:
     )
     save_figure(_stopping_figure(curves, rules, summary), paths.figures, "calibration_stopping")
     return summary
+
+
+def _curve_list(curves: dict) -> str:
+    by_run: dict[str, list[int]] = {}
+    for label, seed in curves:
+        by_run.setdefault(label, []).append(seed)
+    return "; ".join(f"{label} at seeds {', '.join(map(str, seeds))}" for label, seeds in by_run.items())
 
 
 def _stopping_figure(curves: dict, rules: list[StoppingRule], summary: pd.DataFrame):
