@@ -32,7 +32,8 @@ train:
            weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, snapshot_from: 50,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1, steps: 20000}
   pretrain: {data: large}
-  finetune: {data: small, lr: 1.0e-3, warmup: 20, freeze: none}    # calibrated: best validation MSE (paper: 3e-7)
+  finetune: {data: small, lr: 1.0e-3, warmup: 20, freeze: none, head_first: 200}
+  # make calibrate: the longest mean episode on the training behaviours (figures/calibration_candidates.md)
   scratch: {data: large}                    # Large, Small, the memoryless model and the scaling curve
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
