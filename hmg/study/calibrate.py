@@ -63,9 +63,8 @@ def run_dir(study: Study, point: dict, seed: int):
 
 def pretraining_seed(study: Study, seed: int) -> int:
     """The calibration pretraining run that fine-tuning seed `seed` starts from."""
-    section = study.params.calibration
-    runs = section.pretrain_seeds or section.seeds
-    return runs[section.seeds.index(seed) % len(runs)]
+    runs = seeds_of(study, PRETRAINING)
+    return runs[study.params.calibration.seeds.index(seed) % len(runs)]
 
 
 def train_point(study: Study, point: dict, seed: int) -> dict:
