@@ -62,11 +62,21 @@ def test_a_published_notebook_links_its_figures_relatively_and_drops_timings(tmp
     assert nb["cells"][1]["metadata"]["papermill"] == {"status": "completed"}
 
 
+def test_an_executed_notebook_that_printed_nothing_is_published(tmp_path, monkeypatch):
+    monkeypatch.setattr("hmg.study.publish.ROOT", tmp_path)
+    path = executed(tmp_path)
+    nb = json.loads(path.read_text())
+    nb["cells"][1]["outputs"] = []  # a step whose figure is saved, not shown
+    path.write_text(json.dumps(nb))
+    out = publish_notebook(path, tmp_path / "figures")
+    assert json.loads(out.read_text())["cells"][1]["execution_count"] == 1
+
+
 def test_publish_refuses_what_is_not_an_executed_notebook(tmp_path, capsys):
     template = tmp_path / "t.ipynb"
     template.write_text(json.dumps({"cells": [{"cell_type": "code", "outputs": [], "source": []}], "metadata": {}}))
     assert main(["publish", str(template), "--scale", "smoke", "--runs", str(tmp_path)]) == 2
-    assert "a notebook without outputs, expected one that papermill executed" in capsys.readouterr().err
+    assert "cell 0 (code) never ran, expected a notebook that papermill executed" in capsys.readouterr().err
     (tmp_path / "bad.ipynb").write_text("{")
     assert main(["publish", str(tmp_path / "bad.ipynb"), "--scale", "smoke", "--runs", str(tmp_path)]) == 2
     assert "not an executed notebook" in capsys.readouterr().err

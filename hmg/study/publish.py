@@ -56,8 +56,12 @@ def publish_notebook(executed: str | os.PathLike, figures: str | os.PathLike) ->
         raise FileNotFoundError(
             f"{shown(executed)}: not an executed notebook ({type(e).__name__}: {e}); make figures writes them"
         ) from None
-    if not any(c.get("outputs") for c in cells):
-        raise ValueError(f"{shown(executed)}: a notebook without outputs, expected one that papermill executed")
+    # A step may print nothing (its figures shown by link); what marks it executed is its code cells' counts.
+    unrun = [i for i, c in enumerate(cells) if c.get("cell_type") == "code" and c.get("execution_count") is None]
+    if unrun:
+        raise ValueError(
+            f"{shown(executed)}: cell {unrun[0]} (code) never ran, expected a notebook that papermill executed"
+        )
     for cell in cells:
         for key in TIMINGS:
             cell.get("metadata", {}).get("papermill", {}).pop(key, None)
