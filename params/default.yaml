@@ -89,6 +89,8 @@ calibration:
   tolerance: 0.03
   points:
     - {regime: scratch, data: large, seeds: [100, 101]}  # MoCapAct-Large: two curves for the stopping rule
+    - {regime: scratch, data: large, lr: 2.0e-3, seeds: [100, 101]}  # its learning rate: two more rates
+    - {regime: scratch, data: large, lr: 3.0e-3, seeds: [100, 101]}
     # (MoCapAct-Small's two curves were cut when the session ran short: docs/decision-log.md)
     - {regime: finetune, data: small, lr: 1.0e-3}    # full fine-tuning at two rates
     - {regime: finetune, data: small, lr: 3.0e-4}

@@ -23,7 +23,7 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     figures, runs = paths.root / "figures", paths.root / "calibration"
     table = pd.read_csv(figures / "calibration.csv")
     assert list(table.columns[:7]) == ["candidate", "seed", "regime", "data", "lr", "freeze", "head first"]
-    assert list(table.seed) == [100] + [100, 101] * 2 and list(table.regime) == ["scratch"] + ["finetune"] * 4
+    assert list(table.seed) == [100] * 2 + [100, 101] * 2 and list(table.regime) == ["scratch"] * 2 + ["finetune"] * 4
     behaviours = len(read_split(paths.dataset("large"), "train"))
     assert (table["training episodes"] == behaviours).all()  # 1 prompt per training behaviour, no validation one
     # Pretraining and the runs from scratch train on past their best under the watch rule; the fine-tuning
@@ -35,14 +35,27 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     assert (runs / "datasmall-head_first10-regimefinetune-s101" / tuned["init"]).resolve() == runs / "pretrain-s100"
     assert not (runs / "pretrain-s101").exists()
     candidates = pd.read_csv(figures / "calibration_candidates.csv")
-    assert list(candidates.seeds) == [1, 2, 2] and candidates.chosen.sum() == 1
+    assert list(candidates.seeds) == [1, 1, 2, 2] and candidates.chosen.sum() == 2
     tuned_rows = candidates[candidates.regime == "finetune"]
     assert candidates.chosen[tuned_rows["mean length over runs (s)"].idxmax()]  # the rule: the longest mean
+    # The run from scratch at two rates: the one with the longer episodes among those within 3 % of the scale's
+    # own rate's best validation MSE.
+    rates = candidates[candidates.rated].set_index("candidate")
+    own = rates.loc["scratch on small"]
+    fit = rates[rates["best val MSE (mean)"] <= 1.03 * own["best val MSE (mean)"]]
+    assert list(rates.index[rates.chosen]) == [fit["mean length over runs (s)"].idxmax()]
+    # The stopping rule is chosen on the curves the study follows: pretraining and the chosen rate's.
     stopping = pd.read_csv(figures / "calibration_stopping.csv")
     assert list(stopping.runs) == [2, 2] and stopping.chosen.sum() <= 1  # 1 pretraining + 1 from-scratch curve
     per_run = pd.read_csv(figures / "calibration_stopping_runs.csv")
-    assert len(per_run) == 4 and (per_run.dropna().stop <= 40).all()
+    assert len(per_run) == 6 and (per_run.dropna().stop <= 40).all()  # every curve, the rate passed over too
     assert (figures / "calibration.png").exists() and (figures / "calibration_stopping.png").exists()
+    # A rerun reuses the finished runs and their saved episodes: nothing is trained or measured again.
+    episodes = runs / "datasmall-head_first10-regimefinetune-s101" / "episodes-train-r0.npz"
+    made = episodes.stat().st_mtime_ns
+    assert main(["calibrate", "--scale", "smoke", "--runs", str(paths.root.parent), "--quiet"]) == 0
+    assert episodes.stat().st_mtime_ns == made
+    assert pd.read_csv(figures / "calibration.csv").equals(table)
 
 
 def test_sizes_of_the_scaling_curve_are_nested_shares_of_small_or_large():

@@ -25,12 +25,14 @@ The choice is then written into the params file by hand, and the report quotes t
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
 from hmg.evaluate import metrics
+from hmg.evaluate.records import load_meta, load_records, record_path, save_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.stopping import StoppingRule, replay
@@ -91,12 +93,13 @@ def calibrate(study: Study, progress: bool = True) -> pd.DataFrame:
     first.sort(key=lambda p: (p["regime"] != "pretrain", p["data"] != "large"))
     runs = [(p, s) for p in first for s in seeds_of(study, p)]
     in_parallel(train_point, [(study, p, s) for p, s in runs], section.jobs, "calibration runs", progress)
-    if section.stopping:  # the curves: pretraining and the runs from scratch, trained on past their best
-        stopping_table(study, runs)
     later = [(study, p, s) for p in tuned for s in seeds_of(study, p)]
     in_parallel(train_point, later, section.jobs, "fine-tuning points", progress)
-    runs += [(p, s) for _, p, s in later]
-    return candidates_table(study, [(p, s) for p, s in runs if p != PRETRAINING])
+    summary = candidates_table(study, [(p, s) for p, s in runs + [(p, s) for _, p, s in later] if p != PRETRAINING])
+    if section.stopping:  # the curves: pretraining and the runs from scratch, trained on past their best
+        passed_over = set(summary.candidate[(summary.regime == "scratch") & summary.rated & ~summary.chosen])
+        stopping_table(study, runs, passed_over)
+    return summary
 
 
 def _read(run) -> tuple[dict, dict, list[dict]]:
@@ -128,7 +131,7 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
     for point, seed in runs:
         run = run_dir(study, point, seed)
         config, record, log = _read(run)
-        episodes = evaluate(run, behaviours, paths.clips, protocol, progress=False)
+        episodes = _closed_loop(study, run, seed, behaviours, protocol, record)
         rows.append(
             {
                 "candidate": _label(point),
@@ -184,17 +187,53 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
     tuned = summary[summary.regime == "finetune"]
     chosen = tuned["mean length over runs (s)"].idxmax() if len(tuned) else None
     summary["chosen"] = summary.index == chosen
+    rates = _rate_choices(summary, table, section.tolerance)
+    summary["rated"] = summary.candidate.isin(rates)
+    summary.loc[summary.candidate.isin(rates.values()), "chosen"] = True
     save_table(
         summary,
         paths.figures,
         "calibration_candidates",
-        f"The candidates over their calibration seeds ({seeds}), scale `{study.scale}`. The fine-tuning recipe "
-        "chosen (the rule fixed before the runs, docs/decision-log.md): the highest mean over the seeds' runs of "
+        f"The candidates over their calibration seeds ({seeds}), scale `{study.scale}`. The rules fixed before "
+        "the runs (docs/decision-log.md): the fine-tuning recipe with the highest mean over the seeds' runs of "
         "the mean episode length on the training behaviours"
-        + (f": {summary.candidate[chosen]}." if chosen is not None else "; no fine-tuning candidate here."),
+        + (f" ({summary.candidate[chosen]})" if chosen is not None else " (no fine-tuning candidate here)")
+        + "; where a run from scratch has candidate rates (`rated`), the one with the highest such mean among "
+        f"those whose best validation MSE is within {section.tolerance:.0%} of the scale's own rate"
+        + "".join(f" ({rate})" for rate in dict.fromkeys(rates.values()))
+        + ".",
     )
     save_figure(_figure(table), paths.figures, "calibration")
     return summary
+
+
+def _rate_choices(summary: pd.DataFrame, table: pd.DataFrame, tolerance: float) -> dict[str, str]:
+    """{candidate: the rate chosen for its run} for the runs from scratch calibrated at more than one rate: the
+    scale's own rate (the candidate without an `lr` of its own) and the points that set one."""
+    choices = {}
+    scratch = summary[summary.regime == "scratch"]
+    for data in table[table.regime == "scratch"].data.unique():
+        own = scratch[scratch.candidate == f"scratch on {data}"]
+        rated = scratch[scratch.candidate.str.startswith(f"scratch on {data} (lr ")]
+        if own.empty or rated.empty:
+            continue
+        group = pd.concat([own, rated])
+        fit = group[group["best val MSE (mean)"] <= (1 + tolerance) * own["best val MSE (mean)"].iloc[0]]
+        best = fit.candidate[fit["mean length over runs (s)"].idxmax()]
+        choices.update(dict.fromkeys(group.candidate, best))
+    return choices
+
+
+def _closed_loop(study: Study, run, seed: int, behaviours, protocol, record: dict) -> list[dict]:
+    """A calibration run's episodes on the training behaviours, saved in its directory and reused while its
+    protocol and its training record are unchanged (a rerun of the sweep measures only what is new)."""
+    path = record_path(run, "episodes", "train", protocol.seed)  # <run>/episodes-train-r<seed>.npz
+    config = {"protocol": asdict(protocol), "trained": record}
+    if not (path.exists() and load_meta(path).get("config") == config):
+        episodes = evaluate(run, behaviours, study.paths.clips, protocol, progress=False)
+        made_by = {"model": run.name, "run": run.name, "training_seed": seed, "protocol": "calibration-train"}
+        save_records(episodes, path, made_by | {"rollout_seed": protocol.seed}, config)
+    return load_records(path)[0]
 
 
 def _watch(watch: dict) -> str:
@@ -218,9 +257,10 @@ def _figure(table: pd.DataFrame):
     return fig
 
 
-def stopping_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame:
+def stopping_table(study: Study, runs: list[tuple[dict, int]], passed_over: set[str] = frozenset()) -> pd.DataFrame:
     """`calibration_stopping.*`: every candidate rule replayed on every calibration run's validation curve, and
-    the rule chosen; `calibration_curves.csv`, the curves themselves."""
+    the rule chosen on the curves that the study's runs follow (not those of the rates `passed_over`);
+    `calibration_curves.csv`, the curves themselves."""
     section, paths = study.params.calibration, study.paths
     curves = {}
     for point, seed in runs:
@@ -228,11 +268,13 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame:
         curves[(_label(point), seed)] = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
     interval = config["train"]["val_interval"]
     rules = [StoppingRule(r.get("patience", 0), r.get("patience_share", 0.0), interval) for r in section.stopping]
+    followed = {key: curve for key, curve in curves.items() if key[0] not in passed_over}
     rows, per_rule = [], []
     for rule in rules:
-        replays = [(key, replay(rule, curve)) for key, curve in curves.items()]
-        for (label, seed), r in replays:
+        for (label, seed), curve in curves.items():
+            r = replay(rule, curve)
             rows.append({"rule": rule.name, "run": label, "seed": seed, **(r or {"stop": np.nan})})
+        replays = [(key, replay(rule, curve)) for key, curve in followed.items()]
         stopped = [r for _, r in replays if r is not None]
         checked = [r for r in stopped if r["covered"]]
         per_rule.append(
@@ -257,8 +299,14 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame:
         paths.figures,
         "calibration_stopping",
         f"The stopping rule, scale `{study.scale}` (`make calibrate`): each candidate replayed on the validation "
-        f"curves of {len(curves)} calibration runs ({_curve_list(curves)}) trained on past their "
-        f"best ({_watch(section.watch)}). The check: continued for half as many steps again, a run stopped by the "
+        f"curves of {len(followed)} calibration runs ({_curve_list(followed)}) trained on past their "
+        f"best ({_watch(section.watch)})"
+        + (
+            f"; the rates passed over ({'; '.join(sorted(passed_over))}) are in the per-run table"
+            if passed_over
+            else ""
+        )
+        + ". The check: continued for half as many steps again, a run stopped by the "
         f"rule finds a best validation MSE at most {section.tolerance:.0%} lower (`gain`). Chosen (fixed before the "
         "runs): the fewest steps in all among the rules that stop every run and pass every check"
         + (f": {summary.rule[chosen]}." if chosen is not None else "; none passes.")
