@@ -12,6 +12,7 @@ from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.mocapact.dataset import read_split
 from hmg.paths import RunPaths
 from hmg.study import MAIN, ModelSpec, Study
+from hmg.study.calibrate import pretraining_seed
 from hmg.study.claims import Claims
 from hmg.study.history import history_names
 from hmg.study.scaling import crossing, protocols, scaling_names
@@ -275,3 +276,11 @@ def test_the_training_levers_are_measured_on_real_runs(tiny_runs, capsys):
     assert (table["s per step"] > 0).all() and table.setting[1] == "validation every 20 steps"
     assert "| setting" in capsys.readouterr().out
     assert main(["bench-levers", "--scale", "smoke", "--steps", "0"]) == 2
+
+
+def test_a_fine_tuning_seed_outside_the_calibration_seeds_is_named():
+    params = load_params("smoke")  # calibration.seeds 100, 101, both from pretraining run 100
+    s = Study(params, RunPaths.for_scale("smoke"))
+    assert pretraining_seed(s, 101) == 100
+    with pytest.raises(ValueError, match=r"smoke.yaml: a fine-tuning point's seed 7 is not in calibration.seeds"):
+        pretraining_seed(s, 7)

@@ -65,8 +65,13 @@ def run_dir(study: Study, point: dict, seed: int):
 
 def pretraining_seed(study: Study, seed: int) -> int:
     """The calibration pretraining run that fine-tuning seed `seed` starts from."""
-    runs = seeds_of(study, PRETRAINING)
-    return runs[study.params.calibration.seeds.index(seed) % len(runs)]
+    runs, seeds = seeds_of(study, PRETRAINING), study.params.calibration.seeds
+    if seed not in seeds:
+        raise ValueError(
+            f"{study.params.path}: a fine-tuning point's seed {seed} is not in calibration.seeds {list(seeds)}, "
+            "which say which pretraining run each seed starts from"
+        )
+    return runs[seeds.index(seed) % len(runs)]
 
 
 def train_point(study: Study, point: dict, seed: int) -> dict:
