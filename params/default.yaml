@@ -88,11 +88,13 @@ calibration:
     - {patience: 4, patience_share: 0.5}
   tolerance: 0.03
   points:
-    - {regime: scratch, data: large, seeds: [100, 101]}  # MoCapAct-Large: two curves for the stopping rule
+    # Each point names the settings its family varies, so that it keeps its meaning once the scale's recipe
+    # takes the choice.
+    - {regime: scratch, data: large, lr: 1.0e-3, seeds: [100, 101]}  # MoCapAct-Large: curves for the stopping rule
     - {regime: scratch, data: large, lr: 2.0e-3, seeds: [100, 101]}  # its learning rate: two more rates
-    - {regime: scratch, data: large, lr: 3.0e-3, seeds: [100, 101]}
+    # (lr 3e-3 was cut before its runs: docs/decision-log.md)
     # (MoCapAct-Small's two curves were cut when the session ran short: docs/decision-log.md)
-    - {regime: finetune, data: small, lr: 1.0e-3}    # full fine-tuning at two rates
-    - {regime: finetune, data: small, lr: 3.0e-4}
-    - {regime: finetune, data: small, freeze: trunk} # the new head alone
+    - {regime: finetune, data: small, lr: 1.0e-3, head_first: 0}  # full fine-tuning at two rates
+    - {regime: finetune, data: small, lr: 3.0e-4, head_first: 0}
+    - {regime: finetune, data: small, freeze: trunk, head_first: 0}  # the new head alone
     - {regime: finetune, data: small, head_first: 200}  # LP-FT: the head, then everything

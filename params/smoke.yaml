@@ -32,7 +32,7 @@ calibration:
   watch: {patience: 2, patience_share: 1.0, steps: 40}
   stopping: [{patience: 2}, {patience: 2, patience_share: 0.5}]
   points:
-    - {regime: scratch, data: small, seeds: [100]}  # a point's own seeds
+    - {regime: scratch, data: small, lr: 1.0e-3, seeds: [100]}  # a point's own seeds
     - {regime: scratch, data: small, lr: 3.0e-3, seeds: [100]}  # a second rate for it
     - {regime: finetune, data: small, lr: 3.0e-4}
     - {regime: finetune, data: small, head_first: 10}

@@ -29,7 +29,7 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     assert (table["training episodes"] == behaviours).all()  # 1 prompt per training behaviour, no validation one
     # Pretraining and the runs from scratch train on past their best under the watch rule; the fine-tuning
     # candidates as the study's runs do, seed 101 from the one pretraining run, 100 (calibration.pretrain_seeds).
-    scratch = json.loads((runs / "datasmall-regimescratch-s100" / "config.json").read_text())["train"]
+    scratch = json.loads((runs / "datasmall-lr0.001-regimescratch-s100" / "config.json").read_text())["train"]
     assert (scratch["patience_share"], scratch["steps"]) == (1.0, 40)
     tuned = json.loads((runs / "datasmall-head_first10-regimefinetune-s101" / "config.json").read_text())["train"]
     assert (tuned["seed"], tuned["head_first"], tuned["patience_share"], tuned["steps"]) == (101, 10, 0.0, 80)
@@ -39,11 +39,11 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     assert list(candidates.seeds) == [1, 1, 2, 2] and candidates.chosen.sum() == 2
     tuned_rows = candidates[candidates.regime == "finetune"]
     assert candidates.chosen[tuned_rows["mean length over runs (s)"].idxmax()]  # the rule: the longest mean
-    # The run from scratch at two rates: the one with the longer episodes among those within 3 % of the scale's
-    # own rate's best validation MSE.
+    # The run from scratch at two rates: the one with the longer episodes among those within 3 % of the lowest
+    # rate's best validation MSE.
     rates = candidates[candidates.rated].set_index("candidate")
-    own = rates.loc["scratch on small"]
-    fit = rates[rates["best val MSE (mean)"] <= 1.03 * own["best val MSE (mean)"]]
+    lowest = rates.loc["scratch on small (lr 0.001)"]
+    fit = rates[rates["best val MSE (mean)"] <= 1.03 * lowest["best val MSE (mean)"]]
     assert list(rates.index[rates.chosen]) == [fit["mean length over runs (s)"].idxmax()]
     # The stopping rule is chosen on the curves the study follows: pretraining and the chosen rate's.
     stopping = pd.read_csv(figures / "calibration_stopping.csv")

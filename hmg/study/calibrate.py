@@ -204,7 +204,7 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
         "the mean episode length on the training behaviours"
         + (f" ({summary.candidate[chosen]})" if chosen is not None else " (no fine-tuning candidate here)")
         + "; where a run from scratch has candidate rates (`rated`), the one with the highest such mean among "
-        f"those whose best validation MSE is within {section.tolerance:.0%} of the scale's own rate"
+        f"those whose best validation MSE is within {section.tolerance:.0%} of the lowest rate's"
         + "".join(f" ({rate})" for rate in dict.fromkeys(rates.values()))
         + ".",
     )
@@ -213,17 +213,17 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
 
 
 def _rate_choices(summary: pd.DataFrame, table: pd.DataFrame, tolerance: float) -> dict[str, str]:
-    """{candidate: the rate chosen for its run} for the runs from scratch calibrated at more than one rate: the
-    scale's own rate (the candidate without an `lr` of its own) and the points that set one."""
+    """{candidate: the rate chosen for its run} for each run from scratch calibrated at more than one rate (the
+    points that set their own `lr`): the longest mean episodes among the rates whose best validation MSE is within
+    `tolerance` of the lowest rate's."""
     choices = {}
-    scratch = summary[summary.regime == "scratch"]
-    for data in table[table.regime == "scratch"].data.unique():
-        own = scratch[scratch.candidate == f"scratch on {data}"]
-        rated = scratch[scratch.candidate.str.startswith(f"scratch on {data} (lr ")]
-        if own.empty or rated.empty:
+    rated = table[(table.regime == "scratch") & table.candidate.str.contains(r"\(.*lr ", regex=True)]
+    for _, runs in rated.groupby("data", sort=False):
+        group = summary[summary.candidate.isin(runs.candidate)]
+        if len(group) < 2:
             continue
-        group = pd.concat([own, rated])
-        fit = group[group["best val MSE (mean)"] <= (1 + tolerance) * own["best val MSE (mean)"].iloc[0]]
+        lowest = group.candidate == runs.candidate[runs.lr.idxmin()]
+        fit = group[group["best val MSE (mean)"] <= (1 + tolerance) * group["best val MSE (mean)"][lowest].iloc[0]]
         best = fit.candidate[fit["mean length over runs (s)"].idxmax()]
         choices.update(dict.fromkeys(group.candidate, best))
     return choices
