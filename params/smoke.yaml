@@ -34,5 +34,6 @@ calibration:
   points:
     - {regime: scratch, data: small, lr: 1.0e-3, seeds: [100]}  # a point's own seeds
     - {regime: scratch, data: small, lr: 3.0e-3, seeds: [100]}  # a second rate for it
+    - {regime: scratch, data: small, lr: 1.0e-3, steps: 60, seeds: [101]}  # a longer watch: not a rate
     - {regime: finetune, data: small, lr: 3.0e-4}
     - {regime: finetune, data: small, head_first: 10}

@@ -24,7 +24,10 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     figures, runs = paths.root / "figures", paths.root / "calibration"
     table = pd.read_csv(figures / "calibration.csv")
     assert list(table.columns[:7]) == ["candidate", "seed", "regime", "data", "lr", "freeze", "head first"]
-    assert list(table.seed) == [100] * 2 + [100, 101] * 2 and list(table.regime) == ["scratch"] * 2 + ["finetune"] * 4
+    assert (
+        list(table.seed) == [100, 100, 101] + [100, 101] * 2
+        and list(table.regime) == ["scratch"] * 3 + ["finetune"] * 4
+    )
     behaviours = len(read_split(paths.dataset("large"), "train"))
     assert (table["training episodes"] == behaviours).all()  # 1 prompt per training behaviour, no validation one
     # Pretraining and the runs from scratch train on past their best under the watch rule; the fine-tuning
@@ -36,7 +39,7 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     assert (runs / "datasmall-head_first10-regimefinetune-s101" / tuned["init"]).resolve() == runs / "pretrain-s100"
     assert not (runs / "pretrain-s101").exists()
     candidates = pd.read_csv(figures / "calibration_candidates.csv")
-    assert list(candidates.seeds) == [1, 1, 2, 2] and candidates.chosen.sum() == 2
+    assert list(candidates.seeds) == [1, 1, 1, 2, 2] and candidates.chosen.sum() == 2
     tuned_rows = candidates[candidates.regime == "finetune"]
     assert candidates.chosen[tuned_rows["mean length over runs (s)"].idxmax()]  # the rule: the longest mean
     # The run from scratch at two rates: the one with the longer episodes among those within 3 % of the lowest
@@ -45,11 +48,12 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     lowest = rates.loc["scratch on small (lr 0.001)"]
     fit = rates[rates["best val MSE (mean)"] <= 1.03 * lowest["best val MSE (mean)"]]
     assert list(rates.index[rates.chosen]) == [fit["mean length over runs (s)"].idxmax()]
-    # The stopping rule is chosen on the curves the study follows: pretraining and the chosen rate's.
+    assert not rates.index.str.contains("steps 60").any()  # a point that sets more than its rate is no rate
+    # The stopping rule is chosen on the curves the study follows: pretraining, the chosen rate's, the longer watch.
     stopping = pd.read_csv(figures / "calibration_stopping.csv")
-    assert list(stopping.runs) == [2, 2] and stopping.chosen.sum() <= 1  # 1 pretraining + 1 from-scratch curve
+    assert list(stopping.runs) == [3, 3] and stopping.chosen.sum() <= 1
     per_run = pd.read_csv(figures / "calibration_stopping_runs.csv")
-    assert len(per_run) == 6 and (per_run.dropna().stop <= 40).all()  # every curve, the rate passed over too
+    assert len(per_run) == 8 and (per_run.dropna().stop <= 60).all()  # every curve, the rate passed over too
     assert (figures / "calibration.png").exists() and (figures / "calibration_stopping.png").exists()
     # A rerun reuses the finished runs and their saved episodes: nothing is trained or measured again.
     episodes = runs / "datasmall-head_first10-regimefinetune-s101" / "episodes-train-r0.npz"

@@ -192,7 +192,7 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
     tuned = summary[summary.regime == "finetune"]
     chosen = tuned["mean length over runs (s)"].idxmax() if len(tuned) else None
     summary["chosen"] = summary.index == chosen
-    rates = _rate_choices(summary, table, section.tolerance)
+    rates = _rate_choices(summary, runs, section.tolerance)
     summary["rated"] = summary.candidate.isin(rates)
     summary.loc[summary.candidate.isin(rates.values()), "chosen"] = True
     save_table(
@@ -212,18 +212,20 @@ def candidates_table(study: Study, runs: list[tuple[dict, int]]) -> pd.DataFrame
     return summary
 
 
-def _rate_choices(summary: pd.DataFrame, table: pd.DataFrame, tolerance: float) -> dict[str, str]:
+def _rate_choices(summary: pd.DataFrame, runs: list[tuple[dict, int]], tolerance: float) -> dict[str, str]:
     """{candidate: the rate chosen for its run} for each run from scratch calibrated at more than one rate (the
-    points that set their own `lr`): the longest mean episodes among the rates whose best validation MSE is within
-    `tolerance` of the lowest rate's."""
+    points that set their `lr` and nothing else): the longest mean episodes among the rates whose best validation
+    MSE is within `tolerance` of the lowest rate's."""
     choices = {}
-    rated = table[(table.regime == "scratch") & table.candidate.str.contains(r"\(.*lr ", regex=True)]
-    for _, runs in rated.groupby("data", sort=False):
-        group = summary[summary.candidate.isin(runs.candidate)]
+    rates = {
+        _label(p): p for p, _ in runs if p["regime"] == "scratch" and set(p) - {"regime", "data", "seeds"} == {"lr"}
+    }
+    for data in dict.fromkeys(p["data"] for p in rates.values()):
+        group = summary[summary.candidate.isin([c for c, p in rates.items() if p["data"] == data])]
         if len(group) < 2:
             continue
-        lowest = group.candidate == runs.candidate[runs.lr.idxmin()]
-        fit = group[group["best val MSE (mean)"] <= (1 + tolerance) * group["best val MSE (mean)"][lowest].iloc[0]]
+        lowest = group["best val MSE (mean)"][group.candidate.map(lambda c: rates[c]["lr"]).idxmin()]
+        fit = group[group["best val MSE (mean)"] <= (1 + tolerance) * lowest]
         best = fit.candidate[fit["mean length over runs (s)"].idxmax()]
         choices.update(dict.fromkeys(group.candidate, best))
     return choices
