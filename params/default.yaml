@@ -93,6 +93,7 @@ calibration:
     - {regime: scratch, data: large, lr: 1.0e-3, seeds: [100, 101]}  # MoCapAct-Large: curves for the stopping rule
     - {regime: scratch, data: large, lr: 2.0e-3, seeds: [100, 101]}  # its learning rate: two more rates
     # (lr 3e-3 was cut before its runs: docs/decision-log.md)
+    - {regime: scratch, data: large, lr: 1.0e-3, steps: 16000, seeds: [102, 103]}  # the rate chosen, watched longer
     # (MoCapAct-Small's two curves were cut when the session ran short: docs/decision-log.md)
     - {regime: finetune, data: small, lr: 1.0e-3, head_first: 0}  # full fine-tuning at two rates
     - {regime: finetune, data: small, lr: 3.0e-4, head_first: 0}
