@@ -3,6 +3,7 @@ executed at smoke scale through papermill, in order, as `make figures SCALE=smok
 
 import ast
 import json
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -68,6 +69,13 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
             execution_timeout=600,
         )
     figures = runs / "smoke" / "figures"
+    shown = {}  # the figures each executed notebook shows, by link (not embedded)
+    for out in sorted((tmp_path / "executed").glob("*.ipynb")):
+        shown[out.stem] = {Path(link).name for link in re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", out.read_text())}
+        assert all((figures / name).is_file() for name in shown[out.stem]), (out.stem, shown[out.stem])
+    assert {"humanoid.png", "pretraining_curve.png", "learning_curves.png", "dataset_size.png"} <= set().union(
+        *shown.values()
+    ) and "qualitative_wave.png" in shown["08_qualitative"]
     for name in (
         "expert_quality.md",
         "humanoid.png",
