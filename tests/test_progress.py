@@ -1,6 +1,7 @@
 """The whole make's time left: each step's time in the last make, and the plan of the step in progress."""
 
 import json
+import os
 import time
 
 import pandas as pd
@@ -58,3 +59,22 @@ def test_a_step_that_ran_since_the_plan_is_not_counted_and_unknown_steps_are_nam
         progress.done("05_durability", figures, notebooks)
     with pytest.raises(ValueError, match="step 'models': expected one of data, 01_data"):
         progress.start("models", figures, notebooks)
+
+
+def test_a_step_resumed_after_a_kill_keeps_the_time_it_had_spent(tmp_path, monkeypatch):
+    figures, notebooks = tmp_path / "figures", tmp_path / "notebooks"
+    notebooks.mkdir()
+    progress.start("03_models", figures, notebooks)
+    plan = progress.plan_path(notebooks)
+    # Killed 20 min in: its plan started 25 min ago, its last status line 5 min ago.
+    started = time.time() - 1500
+    plan.write_text(json.dumps({**json.loads(plan.read_text()), "started": started}))
+    monkeypatch.setenv(progress.PLAN, str(plan))
+    progress.status()
+    alive = progress.alive_path(notebooks)
+    os.utime(alive, (started + 1200, started + 1200))
+    progress.start("03_models", figures, notebooks)  # the next make resumes it
+    assert 1199 <= progress.done("03_models", figures, notebooks) < 1260
+    assert not alive.exists() and not plan.exists()
+    progress.start("04_dataset_size", figures, notebooks)  # a step started afresh counts from now
+    assert progress.done("04_dataset_size", figures, notebooks) < 60

@@ -4,7 +4,8 @@ written as each step ends), and a plan for the step in progress that the status 
     python -m hmg progress start 03_models --scale default   # before a step: the plan, and one line
     python -m hmg progress done 03_models --scale default    # after it: its time into make_times
 
-The steps are the data and the notebooks in their order. While a step runs, the time left is what the last
+The steps are the data and the notebooks in their order. A step that a killed make left and a later make
+resumes keeps the time it had spent up to its last status line. While a step runs, the time left is what the last
 make's step took minus what this one has taken so far (not below zero), plus the last make's times of the steps
 after it that have not run since it started: an estimate for `make figures` on the machine that made the table.
 """
@@ -44,17 +45,33 @@ def plan_path(notebooks: Path) -> Path:
     return notebooks / ".make_plan.json"
 
 
+def alive_path(notebooks: Path) -> Path:
+    """Touched by each status line of the step in progress: when a killed make last showed signs of life."""
+    return notebooks / ".make_alive"
+
+
+def _spent_before(step: str, notebooks: Path) -> float:
+    """The seconds a killed make had spent in `step`, from its plan's start to its last status line (0: none)."""
+    plan, alive = plan_path(notebooks), alive_path(notebooks)
+    if not (plan.exists() and alive.exists()):
+        return 0.0
+    old = json.loads(plan.read_text())
+    return max(alive.stat().st_mtime - old["started"], 0.0) if old.get("step") == step else 0.0
+
+
 def start(step: str, figures: Path, notebooks: Path, order: list[str] | None = None) -> str:
     """Write the plan of `step`, starting now, among the make's steps `order` (default: steps()); one line
     with the estimate for the whole make."""
     order, times, now = order or steps(), last_times(figures), time.time()
     if step not in order:
         raise ValueError(f"step {step!r}: expected one of {', '.join(order)}")
+    spent = _spent_before(step, notebooks)
+    alive_path(notebooks).unlink(missing_ok=True)
     later = order[order.index(step) + 1 :]
     pending = [s for s in later if not _ran_since(notebooks / f"{s}.ipynb", now)]
     plan = {
         "step": step,
-        "started": now,
+        "started": now - spent,
         "expected_s": times.get(step),
         "after_s": sum(times.get(s, 0.0) for s in pending),
         "unknown": [s for s in (step, *pending) if s not in times],
@@ -82,6 +99,7 @@ def status() -> str:
     path = os.environ.get(PLAN)
     if not path or not Path(path).exists():
         return ""
+    alive_path(Path(path).parent).touch()
     return remaining(json.loads(Path(path).read_text()), time.time())
 
 
@@ -103,4 +121,5 @@ def done(step: str, figures: Path, notebooks: Path) -> float:
         "estimate a make's time left from it.",
     )
     plan_path(notebooks).unlink()
+    alive_path(notebooks).unlink(missing_ok=True)
     return seconds
