@@ -278,10 +278,10 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]], passed_over: set[
     followed = {key: curve for key, curve in curves.items() if key[0] not in passed_over}
     rows, per_rule = [], []
     for rule in rules:
-        for (label, seed), curve in curves.items():
-            r = replay(rule, curve)
+        replays = {key: replay(rule, curve) for key, curve in curves.items()}
+        for (label, seed), r in replays.items():
             rows.append({"rule": rule.name, "run": label, "seed": seed, **(r or {"stop": np.nan})})
-        replays = [(key, replay(rule, curve)) for key, curve in followed.items()]
+        replays = [(key, r) for key, r in replays.items() if key in followed]
         stopped = [r for _, r in replays if r is not None]
         checked = [r for r in stopped if r["covered"]]
         per_rule.append(
