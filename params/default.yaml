@@ -19,7 +19,8 @@ data:
   locomotion_quality_rollouts: 8  # per stepping one 8: a family's 11 x 8 = 88 decide whether it ships
   seed: 0
   workers: auto
-# Training: MoCapAct's GPT at laptop size (micro: 4 layers, 4 heads, width 128, 0.83 M parameters).
+# Training: MoCapAct's GPT at laptop size (tiny: 4 layers, 4 heads, width 64, 0.22 M parameters; the micro
+# preset's width 128 made five runs on Large, trained to their best, five to seven core-hours: docs/decision-log.md).
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 (`make calibrate`, figures/calibration.md).
 # Every run: linear warm-up, then a constant rate, validated every 50 steps on 1024 fixed windows; it stops by
@@ -28,7 +29,7 @@ data:
 # run keeps its weights at steps 50 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time,
 # 1 thread each, the longest first.
 train:
-  common: {preset: micro, dropout: 0.0, batch_size: 64, lr: 1.0e-3, schedule: constant, warmup: 100,
+  common: {preset: tiny, dropout: 0.0, batch_size: 64, lr: 1.0e-3, schedule: constant, warmup: 100,
            weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, snapshot_from: 50,
            checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1, steps: 20000}
   pretrain: {data: large}
@@ -80,21 +81,19 @@ calibration:
   seeds: [100, 101, 102]
   pretrain_seeds: [100, 101]  # fine-tuning seed 102 starts from pretraining run 100, as in the study (s mod 2)
   prompts: 2                # closed loop on the 30 training behaviours, 2 prompts each
-  watch: {patience: 4, patience_share: 1.0, steps: 8000}
+  watch: {patience: 4, patience_share: 1.0, steps: 24000}
   stopping:
     - {patience: 4}
     - {patience: 8}
     - {patience: 4, patience_share: 0.25}
     - {patience: 4, patience_share: 0.5}
+    - {patience: 4, patience_progress: 0.01}
+    - {patience: 4, patience_progress: 0.02}
   tolerance: 0.03
   points:
     # Each point names the settings its family varies, so that it keeps its meaning once the scale's recipe
-    # takes the choice.
+    # takes the choice. (At the micro preset a second rate for Large bought no steps: docs/decision-log.md.)
     - {regime: scratch, data: large, lr: 1.0e-3, seeds: [100, 101]}  # MoCapAct-Large: curves for the stopping rule
-    - {regime: scratch, data: large, lr: 2.0e-3, seeds: [100, 101]}  # its learning rate: two more rates
-    # (lr 3e-3 was cut before its runs: docs/decision-log.md)
-    - {regime: scratch, data: large, lr: 1.0e-3, steps: 16000, seeds: [102, 103]}  # the rate chosen, watched longer
-    # (MoCapAct-Small's two curves were cut when the session ran short: docs/decision-log.md)
     - {regime: finetune, data: small, lr: 1.0e-3, head_first: 0}  # full fine-tuning at two rates
     - {regime: finetune, data: small, lr: 3.0e-4, head_first: 0}
     - {regime: finetune, data: small, freeze: trunk, head_first: 0}  # the new head alone

@@ -29,10 +29,32 @@ def test_a_growing_patience_waits_a_share_of_the_steps_to_the_best():
     values = [10 - i for i in range(20)] + [0.5] * 12  # best at step 1000, then flat
     r = replay(rule, curve(values))
     assert (r["best step"], r["stop"]) == (1000, 1500)
-    assert not rule.stops(1450, 1000) and rule.stops(1500, 1000)
-    assert not rule.stops(1525, 1000)  # only at a validation interval
+    upto = curve(values)
+    assert not rule.stops(upto[:29]) and rule.stops(upto[:30])  # steps 1450 and 1500
+    assert not rule.stops([*upto[:30], (1525, 0.5)])  # only at a validation interval
     assert replay(StoppingRule(patience=0), curve(values)) is None  # patience 0: to the cap
 
 
 def test_a_rule_that_never_fires_within_the_curve_says_so():
     assert replay(StoppingRule(patience=4), curve([5, 4, 3, 2, 1])) is None
+
+
+def test_a_rule_with_progress_waits_until_the_trend_has_flattened():
+    """A slowly falling curve with bumps: patience alone stops on the first bump; with `progress` the run
+    goes on while its best falls by more than that share over the last third of its steps."""
+    trend = [1 + 10 / (10 + i) for i in range(300)]  # falls fast, then slowly, towards 1
+    values = [v * (1.05 if i % 6 == 5 else 1.0) for i, v in enumerate(trend)]  # a bump every sixth validation
+    patience = replay(StoppingRule(patience=1, interval=50), curve(values))
+    flat = replay(StoppingRule(patience=1, interval=50, progress=0.02), curve(values))
+    assert patience["stop"] < flat["stop"]
+    steps = [s for s, _ in curve(values)]
+    at = steps.index(flat["stop"])
+    earlier = min(v for s, v in curve(values)[: at + 1] if s <= flat["stop"] * 2 / 3)
+    assert flat["best"] >= 0.98 * earlier  # it stopped with less than 2 % over the last third
+    before = steps.index(flat["stop"]) - 1
+    assert not StoppingRule(patience=1, interval=50, progress=0.02).stops(curve(values)[: before + 1])
+    assert "over the last third" in StoppingRule(4, progress=0.01).name
+
+
+def test_progress_alone_does_not_stop_a_run_without_patience():
+    assert replay(StoppingRule(patience=0, progress=0.5), curve([1.0] * 50)) is None

@@ -282,17 +282,20 @@ def test_lp_ft_trains_the_head_alone_first_then_everything(tiny_runs, tmp_path):
     assert not torch.equal(probed["blocks.0.attn.key.weight"], tuned["blocks.0.attn.key.weight"])
 
 
-def test_a_growing_patience_stops_where_the_calibration_replays_it(tiny_runs, tmp_path):
+@pytest.mark.parametrize("rule", [(2, 1.0, 0.0), (2, 0.0, 0.05)], ids=["share", "progress"])
+def test_a_long_run_rule_stops_where_the_calibration_replays_it(tiny_runs, tmp_path, rule):
     """The training loop and `replay` (which the calibration runs on saved curves) are one rule."""
     from hmg.learn.stopping import StoppingRule, replay
 
     paths, _ = tiny_runs
-    args = "--steps 400 --data small --fraction 0.5 --patience 2 --patience-share 1.0".split()
+    patience, share, progress = rule
+    args = f"--steps 400 --data small --fraction 0.5 --patience {patience} --patience-share {share}"
+    args = f"{args} --patience-progress {progress}".split()
     assert run(paths, "scratch", *args, "--out", str(tmp_path / "run")) == 0
     record = json.loads((tmp_path / "run" / "record.json").read_text())
     val = [(e["step"], e["val_mse"]) for e in read_jsonl(tmp_path / "run" / "log.jsonl") if "val_mse" in e]
-    replayed = replay(StoppingRule(2, 1.0, 10), val)
-    assert record["stopped"] == "patience" and record["steps"] >= 2 * record["best_step"]
+    replayed = replay(StoppingRule(patience, share, 10, progress), val)
+    assert record["stopped"] == "patience" and record["steps"] >= (1 + share) * record["best_step"]
     assert (replayed["stop"], replayed["best step"], replayed["best"]) == (
         record["steps"],
         record["best_step"],

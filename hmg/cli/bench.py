@@ -175,7 +175,7 @@ def add_gpu_check(verb) -> None:
         "--seconds", type=float, default=20.0, help="timed seconds per measurement, after its warm-up (default: 20)"
     )
     p.add_argument("--batch", type=int, default=256, help="training batch (default: 256, the paper's)")
-    p.add_argument("--preset", default="paper", help="GPT preset: nano, micro, mini or paper (default: paper)")
+    p.add_argument("--preset", default="paper", help="GPT preset: nano, tiny, micro, mini or paper (default: paper)")
     p.add_argument(
         "--rollout-batch",
         type=int,

@@ -51,5 +51,5 @@ def model(args) -> int:
 def add_model(verb) -> None:
     """`model` and its options."""
     p = verb(model, "print a GPT preset's parameter count")
-    p.add_argument("--preset", default="micro", help="nano, micro, mini or paper (default: micro)")
+    p.add_argument("--preset", default="micro", help="nano, tiny, micro, mini or paper (default: micro)")
     p.add_argument("--head", default="action", help="observation or action (default: action)")

@@ -11,7 +11,7 @@ from hmg.mocapact.layout import CONTEXT
 from hmg.mocapact.observations import OBSERVATION_SETS
 
 # GPT sizes (hmg.learn.model.PRESETS holds their shapes; a test keeps the two lists equal).
-GPT_PRESETS = ("nano", "micro", "mini", "paper")
+GPT_PRESETS = ("nano", "tiny", "micro", "mini", "paper")
 
 
 REGIMES = ("pretrain", "finetune", "scratch")
@@ -30,7 +30,7 @@ class TrainConfig:
     init: str | None = None
     """finetune: the pretraining run directory or checkpoint file."""
     preset: str = "micro"
-    """GPT size: nano, micro, mini or paper (hmg.learn.model.PRESETS)."""
+    """GPT size: nano, tiny, micro, mini or paper (hmg.learn.model.PRESETS)."""
     dropout: float | None = None
     """Overrides the preset's dropout (MoCapAct: 0.1)."""
     context: int | None = None
@@ -81,6 +81,10 @@ class TrainConfig:
     patience_share: float = 0.0
     """Early stopping on a long run: the run also waits at least this share of its best validation's step
     (0.25: a best at step 4000 waits 1000 steps), so that it does not stop on a bump (hmg.learn.stopping)."""
+    patience_progress: float = 0.0
+    """Early stopping on a long run: the run also waits until its best validation MSE has fallen by less than
+    this share over the last third of its steps (0.01: 1 %), so that it stops once its trend has flattened,
+    not on a bump (hmg.learn.stopping)."""
     snapshot_from: int = 0
     """Keep the weights at log-spaced steps, snapshot_from · 2^k up to the run's last step
     (snapshots/step-<s>.pt, each validated): the closed-loop learning curves; 0: none."""
@@ -125,7 +129,7 @@ class TrainConfig:
             *positive(self, "steps", "batch_size", "lr", "grad_clip"),
             *positive(self, "val_interval", "val_windows", "checkpoint_interval", "log_interval"),
             *at_least(self, 0, "warmup", "weight_decay", "obs_var_floor", "seed", "patience", "snapshot_from"),
-            *at_least(self, 0, "patience_share", "head_first"),
+            *at_least(self, 0, "patience_share", "patience_progress", "head_first"),
             *at_least(self, 1, "threads"),
             (0 <= self.min_lr_ratio <= 1, f"min_lr_ratio: {self.min_lr_ratio}, expected 0 <= ratio <= 1"),
             (all(0 <= b < 1 for b in self.betas), f"betas: {self.betas}, expected two values in [0, 1)"),

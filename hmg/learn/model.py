@@ -58,6 +58,7 @@ class GPTConfig:
 
 PRESETS = {
     "nano": GPTConfig(n_layer=2, n_head=2, n_embd=32),
+    "tiny": GPTConfig(n_layer=4, n_head=4, n_embd=64),
     "micro": GPTConfig(n_layer=4, n_head=4, n_embd=128),
     "mini": GPTConfig(n_layer=6, n_head=6, n_embd=192),
     "paper": GPTConfig(n_layer=8, n_head=8, n_embd=768, dropout=0.1),  # MoCapAct's used config

@@ -319,6 +319,8 @@ class Run:
     step: int = 0
     best: tuple[float, int] = (math.inf, -1)
     """(best validation MSE, its step)."""
+    validations: list[tuple[int, float]] = dataclasses.field(default_factory=list)
+    """(step, validation MSE) so far: what the stopping rule decides on (a resumed run reads them from its log)."""
 
     @property
     def last(self) -> Path:
@@ -349,7 +351,7 @@ class Run:
 
     def patience_ran_out(self) -> bool:
         """Early stopping: the run has waited long enough since its best validation (hmg.learn.stopping)."""
-        return stopping_rule(self.cfg).stops(self.step, self.best[1])
+        return stopping_rule(self.cfg).stops(self.validations)
 
     def checkpoint(self, path: Path, done: bool = False, record: dict | None = None, weights_only: bool = False):
         """Save the run's state to `path` (`weights_only`: what a policy needs, without the optimiser)."""
@@ -383,6 +385,11 @@ class Run:
         cfg, world, model, optimizer = self.cfg, self.world, self.model, self.optimizer
         if world.main:
             _truncate_log(self.log, self.step)
+            self.validations = [(e["step"], e["val_mse"]) for e in _log_lines(self.log) if "val_mse" in e]
+        if world.size > 1:
+            shared = [self.validations]
+            dist.broadcast_object_list(shared, src=0)
+            self.validations = shared[0]
         net = model if world.size == 1 else torch.nn.parallel.DistributedDataParallel(model)
         if cfg.compile:
             net = torch.compile(net)
@@ -417,13 +424,14 @@ class Run:
             if step % cfg.val_interval == 0 or step == cfg.steps or is_snapshot(cfg, step):
                 val = validate(model, cfg, val_set, world) if world.main else math.nan
                 record = {"val_mse": val}
+                self.validations.append((step, val))
                 if world.main and val < self.best[0]:
                     self.best = (val, step)
                     self.checkpoint(self.out / "best.pt")
-                if world.size > 1:  # every process stops early at the same step: rank 0's best decides
-                    shared = [self.best]
+                if world.size > 1:  # every process stops early at the same step: rank 0's validations decide
+                    shared = [self.best, self.validations]
                     dist.broadcast_object_list(shared, src=0)
-                    self.best = tuple(shared[0])
+                    self.best, self.validations = tuple(shared[0]), shared[1]
                 if is_snapshot(cfg, step):
                     self.checkpoint(snapshot_path(self.out, step), weights_only=True)
             if step % cfg.log_interval == 0 or record is not None:
@@ -463,7 +471,7 @@ class Run:
 
 
 def stopping_rule(cfg: TrainConfig) -> StoppingRule:
-    return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval)
+    return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval, cfg.patience_progress)
 
 
 def _stored(cfg: TrainConfig, out: Path) -> dict:
@@ -505,6 +513,10 @@ def _truncate_log(path: Path, step: int) -> None:
         write_text(path, "".join(json.dumps(line) + "\n" for line in read_jsonl(path) if line["step"] <= step))
 
 
+def _log_lines(log_path: Path) -> list[dict]:
+    return read_jsonl(log_path) if log_path.exists() else []
+
+
 def _wall(log_path: Path) -> float:
-    lines = read_jsonl(log_path) if log_path.exists() else []
+    lines = _log_lines(log_path)
     return lines[-1]["wall_s"] if lines else 0.0

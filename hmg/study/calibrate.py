@@ -274,7 +274,10 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]], passed_over: set[
         config, _, log = _read(run_dir(study, point, seed))
         curves[(_label(point), seed)] = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
     interval = config["train"]["val_interval"]
-    rules = [StoppingRule(r.get("patience", 0), r.get("patience_share", 0.0), interval) for r in section.stopping]
+    rules = [
+        StoppingRule(r.get("patience", 0), r.get("patience_share", 0.0), interval, r.get("patience_progress", 0.0))
+        for r in section.stopping
+    ]
     followed = {key: curve for key, curve in curves.items() if key[0] not in passed_over}
     rows, per_rule = [], []
     for rule in rules:
@@ -296,8 +299,10 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]], passed_over: set[
             }
         )
     summary = pd.DataFrame(per_rule)
-    passing = summary[
-        (summary["stopped within the curve"] == summary.runs) & (summary[f"over {section.tolerance:.0%}"] == 0)
+    passing = summary[  # a stop that the curve does not cover is not a check passed
+        (summary["stopped within the curve"] == summary.runs)
+        & (summary["checked (curve reaches 1.5 x stop)"] == summary.runs)
+        & (summary[f"over {section.tolerance:.0%}"] == 0)
     ]
     chosen = passing["steps in all"].idxmin() if len(passing) else None
     summary["chosen"] = summary.index == chosen
@@ -315,7 +320,7 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]], passed_over: set[
         )
         + ". The check: continued for half as many steps again, a run stopped by the "
         f"rule finds a best validation MSE at most {section.tolerance:.0%} lower (`gain`). Chosen (fixed before the "
-        "runs): the fewest steps in all among the rules that stop every run and pass every check"
+        "runs): the fewest steps in all among the rules that stop every run, each stop checked and passed"
         + (f": {summary.rule[chosen]}." if chosen is not None else "; none passes.")
         + " Per run: calibration_stopping_runs.csv.",
     )
