@@ -11,7 +11,6 @@ has flattened, so that it does not stop on a bump.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 PROGRESS_WINDOW = 1 / 3
