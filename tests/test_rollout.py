@@ -10,7 +10,7 @@ import torch
 from hmg.__main__ import main
 from hmg.config import RolloutConfig, TrainConfig
 from hmg.evaluate import rollout as R
-from hmg.evaluate.records import load_meta, load_records, record_path, save_records
+from hmg.evaluate.records import load_meta, load_records, record_path, save_records, saved_records
 from hmg.learn.checkpoint import load_checkpoint
 from hmg.learn.train import window_predictions
 from hmg.mocapact.cache import WindowDataset, build_cache
@@ -261,3 +261,21 @@ def test_the_rollouts_policy_predicts_what_training_does_at_the_same_position(se
         acted = policy.act(policy.context_of(list(history[: t + 1]))[None])[0]
         window, position = max(t - 31, 0), min(t, 31)  # the training window whose position `position` is step t
         np.testing.assert_allclose(acted, np.clip(trained[window, position], -1, 1), atol=1e-5, err_msg=f"step {t}")
+
+
+def test_saved_records_are_made_once_per_config(tmp_path):
+    """What the study and the calibration reuse: records made under the same config are read back, not made
+    again; another config (a retrained model, another protocol) makes them again."""
+    made = []
+
+    def make(length=5):
+        made.append(length)
+        return [{"clip": "c", "length": length, "joints": np.zeros((length, 3), np.float32)}]
+
+    made_by = {"model": "m", "run": "m", "training_seed": 0, "protocol": "train", "rollout_seed": 0}
+    path = tmp_path / "m-train-r0.npz"
+    first = saved_records(path, {"trained": 1}, made_by, make)
+    again = saved_records(path, {"trained": 1}, made_by, lambda: make(7))
+    assert made == [5] and again[0]["length"] == first[0]["length"] == 5
+    other = saved_records(path, {"trained": 2}, made_by, lambda: make(7))
+    assert made == [5, 7] and other[0]["length"] == 7 and load_meta(path)["config"] == {"trained": 2}

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from io import StringIO
 from pathlib import Path
 
@@ -77,3 +78,12 @@ def load_records(path: str | os.PathLike) -> tuple[list[dict], dict]:
         a, b = offsets[i], offsets[i + 1]
         records.append({**row, **{k: v[a:b] for k, v in arrays.items()}})
     return records, meta
+
+
+def saved_records(path: str | os.PathLike, config: dict, made_by: dict, make: Callable[[], list[dict]]) -> list[dict]:
+    """The records at `path` while they were made under `config` (the protocol, the training record, ...);
+    otherwise `make()`'s, saved there first with `made_by` (MADE_BY): a rerun measures only what changed."""
+    path = Path(path)
+    if not (path.exists() and load_meta(path).get("config") == config):
+        save_records(make(), path, made_by, config)
+    return load_records(path)[0]

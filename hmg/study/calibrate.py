@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from hmg.evaluate import metrics
-from hmg.evaluate.records import load_meta, load_records, record_path, save_records
+from hmg.evaluate.records import record_path, saved_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.stopping import StoppingRule, replay
@@ -236,11 +236,11 @@ def _closed_loop(study: Study, run, seed: int, behaviours, protocol, record: dic
     protocol and its training record are unchanged (a rerun of the sweep measures only what is new)."""
     path = record_path(run, "episodes", "train", protocol.seed)  # <run>/episodes-train-r<seed>.npz
     config = {"protocol": asdict(protocol), "trained": record}
-    if not (path.exists() and load_meta(path).get("config") == config):
-        episodes = evaluate(run, behaviours, study.paths.clips, protocol, progress=False)
-        made_by = {"model": run.name, "run": run.name, "training_seed": seed, "protocol": "calibration-train"}
-        save_records(episodes, path, made_by | {"rollout_seed": protocol.seed}, config)
-    return load_records(path)[0]
+    made_by = {"model": run.name, "run": run.name, "training_seed": seed, "protocol": "calibration-train"}
+    made_by["rollout_seed"] = protocol.seed
+    return saved_records(
+        path, config, made_by, lambda: evaluate(run, behaviours, study.paths.clips, protocol, progress=False)
+    )
 
 
 def _watch(watch: dict) -> str:

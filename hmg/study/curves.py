@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from hmg.evaluate import inference, metrics
-from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
+from hmg.evaluate.records import RAGGED, record_path, saved_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import read_jsonl, save_figure, save_table
 from hmg.learn.checkpoint import snapshots
@@ -54,7 +54,9 @@ def evaluate_curves(study: Study, names=CURVE_MODELS, seeds=None, progress: bool
     for name, seed, step, checkpoint, run in jobs:
         path = record_path(paths.evaluation, f"{run.name}-step{step}", "curve", cfg.seed)
         config = {"protocol": asdict(cfg), "trained": json.loads((run / "record.json").read_text()), "step": step}
-        if not (path.exists() and load_meta(path).get("config") == config):
+
+        def make(name=name, seed=seed, step=step, checkpoint=checkpoint):
+            nonlocal plan
             if clock:
                 clock.next(f"{name} s{seed} at step {step}")
             if plan is None:
@@ -62,10 +64,10 @@ def evaluate_curves(study: Study, names=CURVE_MODELS, seeds=None, progress: bool
             records = evaluate(
                 checkpoint, clips, paths.clips, cfg, progress=progress, desc=f"{name} s{seed} step {step}", **plan
             )
-            records = [{k: v for k, v in r.items() if k not in RAGGED or k == "joints"} for r in records]
-            made_by = {"model": name, "run": run.name, "training_seed": seed, "protocol": "curve"}
-            save_records(records, path, made_by | {"rollout_seed": cfg.seed}, config)
-        out[(name, seed, step)] = metrics.seconds(load_records(path)[0])
+            return [{k: v for k, v in r.items() if k not in RAGGED or k == "joints"} for r in records]
+
+        made_by = {"model": name, "run": run.name, "training_seed": seed, "protocol": "curve", "rollout_seed": cfg.seed}
+        out[(name, seed, step)] = metrics.seconds(saved_records(path, config, made_by, make))
     return out
 
 

@@ -13,7 +13,7 @@ from hmg.config import (
     RolloutConfig,
 )
 from hmg.evaluate import inference, metrics
-from hmg.evaluate.records import RAGGED, load_meta, load_records, record_path, save_records
+from hmg.evaluate.records import RAGGED, record_path, saved_records
 from hmg.evaluate.rollout import evaluate
 from hmg.io import save_figure, save_table
 from hmg.learn.checkpoint import model_from_checkpoint
@@ -46,7 +46,8 @@ def _evaluate(
             "trained": None if model is None else json.loads((model / "record.json").read_text()),
             **({} if model is None or context is None else {"context": context}),
         }
-        if not (path.exists() and load_meta(path).get("config") == config):
+
+        def make(name=name, seed=seed, model=model):
             if clock:
                 clock.next(f"{name} s{seed}")
             if (model is None) not in plans:
@@ -61,10 +62,11 @@ def _evaluate(
                 context=None if model is None else context,
                 **plans[model is None],
             )
-            if keep is not None:
-                records = [{k: v for k, v in r.items() if k not in RAGGED or k in keep} for r in records]
-            save_records(records, path, made_by, config)
-        out[(name, seed, condition)] = load_records(path)[0]
+            if keep is None:
+                return records
+            return [{k: v for k, v in r.items() if k not in RAGGED or k in keep} for r in records]
+
+        out[(name, seed, condition)] = saved_records(path, config, made_by, make)
     return out
 
 
