@@ -82,6 +82,7 @@ calibration:
   pretrain_seeds: [100, 101]  # fine-tuning seed 102 starts from pretraining run 100, as in the study (s mod 2)
   prompts: 2                # closed loop on the 30 training behaviours, 2 prompts each
   watch: {patience: 4, patience_share: 1.0, steps: 24000}
+  pretrain_watch: {steps: 6000}  # pretraining creeps on by < 0.1 % per 1000 steps from step 2500
   stopping:
     - {patience: 4}
     - {patience: 8}

@@ -34,6 +34,8 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     # candidates as the study's runs do, seed 101 from the one pretraining run, 100 (calibration.pretrain_seeds).
     scratch = json.loads((runs / "datasmall-lr0.001-regimescratch-s100" / "config.json").read_text())["train"]
     assert (scratch["patience_share"], scratch["steps"]) == (1.0, 40)
+    pretraining = json.loads((runs / "pretrain-s100" / "config.json").read_text())["train"]
+    assert (pretraining["patience_share"], pretraining["steps"]) == (1.0, 30)  # calibration.pretrain_watch
     tuned = json.loads((runs / "datasmall-head_first10-regimefinetune-s101" / "config.json").read_text())["train"]
     assert (tuned["seed"], tuned["head_first"], tuned["patience_share"], tuned["steps"]) == (101, 10, 0.0, 80)
     assert (runs / "datasmall-head_first10-regimefinetune-s101" / tuned["init"]).resolve() == runs / "pretrain-s100"

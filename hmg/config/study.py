@@ -186,6 +186,9 @@ class CalibrationConfig:
     """TrainConfig overrides (patience, patience_share, patience_progress, steps) under which the calibration's
     pretraining and from-scratch runs train on past their best, so that the candidate stopping rules can be
     replayed on their validation curves (the fine-tuning candidates train under the scale's own rule)."""
+    pretrain_watch: dict = dataclasses.field(default_factory=dict)
+    """TrainConfig overrides on top of `watch` for the pretraining runs (a lower `steps`: a curve that creeps on
+    by a fraction of a percent would otherwise take the whole watch)."""
     stopping: tuple[dict, ...] = ()
     """Candidate stopping rules ({patience, patience_share, patience_progress}), replayed on every calibration
     run's curve."""
@@ -212,6 +215,7 @@ class CalibrationConfig:
             )
             check_section(TrainConfig, {k: v for k, v in point.items() if k != "seeds"}, f"points[{i}]")
         check_section(TrainConfig, self.watch, "watch")
+        check_section(TrainConfig, self.pretrain_watch, "pretrain_watch")
         for i, rule in enumerate(self.stopping):
             require(
                 (

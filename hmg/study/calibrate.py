@@ -80,6 +80,7 @@ def train_point(study: Study, point: dict, seed: int) -> dict:
     out = run_dir(study, point, seed)
     watch = study.params.calibration.watch if point["regime"] != "finetune" else {}
     if point == PRETRAINING:
+        watch = watch | study.params.calibration.pretrain_watch
         return train(study.train_config(PRETRAIN, seed, **watch), out, study.paths, progress=False)
     spec = ModelSpec(point["regime"], point["data"], point.get("fraction", 1.0))
     extra = watch | {k: v for k, v in point.items() if k not in ("regime", "data", "fraction", "seeds")}
