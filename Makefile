@@ -45,7 +45,7 @@ $(ENV): environment.lock pyproject.toml
 test: $(ENV)
 	$(PY) -m ruff check hmg tests notebooks
 	$(PY) -m ruff format --check hmg tests notebooks
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto
 
 # The collection resumes where a killed run stopped, and rebuilds when its parameters or code change.
 data: $(RUNS)/data/.done
