@@ -7,7 +7,8 @@ data:
   # in-place families, 2 + 1 each (the arm, head and trunk ones end at the cap for every model). Side step
   # and march with a gesture pass make locomotion (72/88, 77/88) but not once resampled (43/64, 48/64).
   families: [march, turn, walk, squat, weight_shift, combo]
-  train_per_family: 8     # 24 training stepping behaviours (+ 6 in-place)
+  train_per_family: 4     # 12 training stepping behaviours (+ 6 in-place): a Large that a run trains through to
+                          # its best within a working session (docs/decision-log.md, 2026-12-24)
   val_per_family: 3       # 9 held-out stepping behaviours (+ 3 in-place)
   in_place_per_family: [2, 1]
   duration: [6.0, 10.0]
@@ -46,7 +47,7 @@ study:
   pretrain_seeds: [0, 1]    # HMG seed s fine-tunes from pretraining run s mod 2
   ablation_seeds: [0, 1]
   jobs: auto
-  train_prompts: 1          # 30 training behaviours x 1 prompt x 5 seeds = 150 episodes per model
+  train_prompts: 2          # 18 training behaviours x 2 prompts x 5 seeds = 180 episodes per model
   val_prompts: 4            # 12 validation behaviours x 4 prompts x 5 seeds = 240 episodes per model
   curve_prompts: 1          # the closed-loop curves: 12 episodes per checkpoint and seed
   pushes: [10, 20, 30]      # N·s on the pelvis (70 kg: 0.14-0.43 m/s); the expert stands 77 % at 20
@@ -80,9 +81,9 @@ calibration:
   jobs: auto
   seeds: [100, 101, 102]
   pretrain_seeds: [100, 101]  # fine-tuning seed 102 starts from pretraining run 100, as in the study (s mod 2)
-  prompts: 2                # closed loop on the 30 training behaviours, 2 prompts each
+  prompts: 3                # closed loop on the 18 training behaviours, 3 prompts each
   watch: {patience: 4, patience_share: 1.0, steps: 24000}
-  pretrain_watch: {steps: 6000}  # pretraining creeps on by < 0.1 % per 1000 steps from step 2500
+  pretrain_watch: {steps: 5000}  # the tiny GPT's pretraining creeps on by < 0.1 % per 1000 steps
   stopping:
     - {patience: 4}
     - {patience: 8}
