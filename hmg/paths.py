@@ -9,6 +9,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = ROOT / "params"
 FIGURES = ROOT / "figures"
+MAKE_STATE = ".make_"
+"""The prefix of the files in which a running `make` keeps its plan (hmg.study.progress), in the notebooks
+directory: a data rebuild discards the executed notebooks there, not the state of the make that runs it."""
 
 
 class MissingStep(FileNotFoundError):

@@ -15,6 +15,7 @@ from hmg.mocapact.dataset import describe, read_episode, read_split
 from hmg.mocapact.layout import REF_LOOKAHEAD
 from hmg.paths import RunPaths
 from hmg.sim import collect
+from hmg.study.progress import plan_path
 
 CFG = DataConfig(**TINY)
 
@@ -137,8 +138,13 @@ def test_changed_parameters_rebuild(collected, tmp_path):
     trained = one.root / "models" / "scratch-small-s0" / "last.pt"  # made from the old data
     trained.parent.mkdir(parents=True)
     trained.write_bytes(b"weights")
+    one.notebooks.mkdir(parents=True)
+    executed, plan = one.notebooks / "03_models.ipynb", plan_path(one.notebooks)  # the make that rebuilds
+    executed.write_text("{}")
+    plan.write_text("{}")
     collect.collect(DataConfig(**{**small_cfg.__dict__, "noise": 0.05}), one, progress=False)
-    assert not trained.exists()
+    assert not trained.exists() and not executed.exists()
+    assert plan.exists()  # the make in progress keeps its plan: its step ends as it began
     with h5py.File(one.dataset("small") / "SYN_stand_000.hdf5", "r") as f:
         name = next(k for k in f if k.startswith("SYN"))
         noise = f[f"{name}/0/actions"][()] - f[f"{name}/0/mean_actions"][()]

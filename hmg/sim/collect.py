@@ -37,7 +37,7 @@ from hmg.io import atomic_path, write_json, write_text
 from hmg.mocapact.dataset import clip_files
 from hmg.mocapact.h5 import write_clip_file, write_dataset_metrics
 from hmg.mocapact.layout import EMBEDDED_OBSERVABLES, REF_LOOKAHEAD
-from hmg.paths import ROOT, RunPaths, expert_reference, project_path
+from hmg.paths import MAKE_STATE, ROOT, RunPaths, expert_reference, project_path
 from hmg.processes import die_with_parent
 from hmg.seeding import stream
 from hmg.sim import clips, tracking
@@ -254,7 +254,12 @@ def _stamp(paths: RunPaths, key: str, also: tuple[Path, ...] = ()) -> None:
             ", ".join(d.name for d in (*also, *stale)),
         )
         for d in (*also, *stale):
-            shutil.rmtree(d, ignore_errors=True)
+            if d == paths.notebooks and d.is_dir():  # the make in progress keeps its plan
+                for f in d.iterdir():
+                    if not f.name.startswith(MAKE_STATE):
+                        shutil.rmtree(f) if f.is_dir() else f.unlink()
+            else:
+                shutil.rmtree(d, ignore_errors=True)
     paths.root.mkdir(parents=True, exist_ok=True)
     _write_if_changed(stamp, key)
 

@@ -21,7 +21,7 @@ import pandas as pd
 
 from hmg.config.checks import cores
 from hmg.io import save_table, write_json
-from hmg.paths import ROOT
+from hmg.paths import MAKE_STATE, ROOT
 
 TABLE = "make_times"
 PLAN = "HMG_MAKE_PLAN"  # the environment variable that names the plan of the step in progress
@@ -42,12 +42,12 @@ def last_times(figures: Path) -> dict[str, float]:
 
 
 def plan_path(notebooks: Path) -> Path:
-    return notebooks / ".make_plan.json"
+    return notebooks / f"{MAKE_STATE}plan.json"
 
 
 def alive_path(notebooks: Path) -> Path:
     """Touched by each status line of the step in progress: when a killed make last showed signs of life."""
-    return notebooks / ".make_alive"
+    return notebooks / f"{MAKE_STATE}alive"
 
 
 def _spent_before(step: str, notebooks: Path) -> float:
