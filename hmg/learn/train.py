@@ -350,8 +350,10 @@ class Run:
         return ckpt["record"]
 
     def patience_ran_out(self) -> bool:
-        """Early stopping: the run has waited long enough since its best validation (hmg.learn.stopping)."""
-        return stopping_rule(self.cfg).stops(self.validations)
+        """Early stopping: the run has waited long enough since its best validation (hmg.learn.stopping). Decided
+        at a validation only: the rule reads every validation so far, and the loop asks at every step."""
+        just_validated = bool(self.validations) and self.validations[-1][0] == self.step
+        return just_validated and stopping_rule(self.cfg).stops(self.validations)
 
     def checkpoint(self, path: Path, done: bool = False, record: dict | None = None, weights_only: bool = False):
         """Save the run's state to `path` (`weights_only`: what a policy needs, without the optimiser)."""

@@ -238,7 +238,7 @@ def _closed_loop(study: Study, run, seed: int, behaviours, protocol, record: dic
     path = record_path(run, "episodes", "train", protocol.seed)  # <run>/episodes-train-r<seed>.npz
     config = {"protocol": asdict(protocol), "trained": record}
     made_by = {"model": run.name, "run": run.name, "training_seed": seed, "protocol": "calibration-train"}
-    made_by["rollout_seed"] = protocol.seed
+    made_by |= {"rollout_seed": protocol.seed}
     return saved_records(
         path, config, made_by, lambda: evaluate(run, behaviours, study.paths.clips, protocol, progress=False)
     )
