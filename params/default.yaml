@@ -82,7 +82,7 @@ calibration:
   seeds: [100, 101, 102]
   pretrain_seeds: [100, 101]  # fine-tuning seed 102 starts from pretraining run 100, as in the study (s mod 2)
   prompts: 3                # closed loop on the 18 training behaviours, 3 prompts each
-  watch: {patience: 4, patience_share: 1.0, steps: 24000}
+  watch: {patience: 4, patience_share: 1.0, steps: 36000}  # 1.5 x 24000: checks any stop by step 24000
   pretrain_watch: {steps: 5000}  # the tiny GPT's pretraining creeps on by < 0.1 % per 1000 steps
   stopping:
     - {patience: 4}

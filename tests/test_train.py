@@ -228,9 +228,39 @@ def test_bad_input(tiny_runs, tmp_path, capsys):
         )
     finally:
         os.chdir(cwd)
-    # Same directory, other settings: refused rather than mixed.
-    assert run(paths, "scratch", "--steps", "7", "--out", str(tmp_path / "act")) == 2
+    # Same directory, other settings: refused rather than mixed; so is a new cap under a schedule that it shapes.
+    assert run(paths, "scratch", "--steps", "5", "--lr", "1e-2", "--out", str(tmp_path / "act")) == 2
     assert "another configuration" in capsys.readouterr().err
+    cosine = ["--schedule", "cosine", "--out", str(tmp_path / "cosine")]
+    assert run(paths, "scratch", "--steps", "5", *cosine) == 0
+    assert run(paths, "scratch", "--steps", "7", *cosine) == 2
+    assert "only a run with a constant rate can change its cap" in capsys.readouterr().err
+
+
+def test_a_run_at_its_cap_goes_on_under_a_raised_cap_as_one_run(tiny_runs, tmp_path, capsys):
+    """The calibration's watch lengthened: a run that ended at its cap, asked again with a higher one, trains on
+    to the same weights and log as a run that had the higher cap from the start; a lower cap is refused."""
+    paths, _ = tiny_runs
+    args = "--data large --schedule constant --patience 0".split()
+    assert run(paths, "scratch", *args, "--steps", "40", "--out", str(tmp_path / "whole")) == 0
+    assert run(paths, "scratch", *args, "--steps", "20", "--out", str(tmp_path / "raised")) == 0
+    assert json.loads((tmp_path / "raised" / "record.json").read_text())["steps"] == 20
+    assert run(paths, "scratch", *args, "--steps", "40", "--out", str(tmp_path / "raised")) == 0
+    record = json.loads((tmp_path / "raised" / "record.json").read_text())
+    assert record["steps"] == 40 and record["stopped"] == "cap"
+    assert json.loads((tmp_path / "raised" / "config.json").read_text())["train"]["steps"] == 40
+    assert_same_weights(weights(tmp_path / "whole" / "last.pt"), weights(tmp_path / "raised" / "last.pt"))
+    assert_same_weights(weights(tmp_path / "whole" / "best.pt"), weights(tmp_path / "raised" / "best.pt"))
+    drop_wall = [
+        {k: v for k, v in e.items() if k not in ("wall_s", "samples_per_s")}
+        for e in read_jsonl(tmp_path / "whole" / "log.jsonl")
+    ]
+    assert [
+        {k: v for k, v in e.items() if k not in ("wall_s", "samples_per_s")}
+        for e in read_jsonl(tmp_path / "raised" / "log.jsonl")
+    ] == drop_wall
+    assert run(paths, "scratch", *args, "--steps", "30", "--out", str(tmp_path / "raised")) == 2
+    assert "not below the steps it has done" in capsys.readouterr().err
 
 
 def test_early_stopping_ends_at_patience_keeps_snapshots_and_resumes_the_same(tiny_runs, tmp_path):

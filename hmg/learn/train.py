@@ -333,21 +333,41 @@ class Run:
     def resume(self) -> dict | None:
         """Restore `last.pt`; the final record if the run had finished."""
         ckpt = load_checkpoint(self.last)
-        if not _same_run(ckpt["train_config"], asdict(self.cfg), self.out):
+        stored = ckpt["train_config"]
+        if not _same_run({**stored, "steps": self.cfg.steps}, asdict(self.cfg), self.out):
             raise TrainingError(
                 f"{self.last}: this directory holds a run with another configuration; "
                 "choose another output directory or delete it"
             )
+        reopened = stored["steps"] != self.cfg.steps and self._cap_changes(ckpt)
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.step, self.best = ckpt["step"], tuple(ckpt["best"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        if not ckpt.get("done"):
+        if not ckpt.get("done") or reopened:
             return None
         # finished: nothing to train (delete the directory to train again)
         if self.world.main and not (self.out / "record.json").exists():
             _write_record(self.out, ckpt["record"])
         return ckpt["record"]
+
+    def _cap_changes(self, ckpt: dict) -> bool:
+        """A run whose cap changed since `ckpt`: the same run under its new cap (with a constant rate the cap
+        changes none of the steps before it), or refused. True: a run that ended at its old cap goes on (the
+        calibration's watch, lengthened)."""
+        stopped = (ckpt.get("record") or {}).get("stopped")
+        if stopped == "patience":
+            return False  # it stopped before either cap
+        if self.cfg.schedule != "constant" or ckpt["step"] > self.cfg.steps:
+            raise TrainingError(
+                f"{self.last}: this run is at step {ckpt['step']} of a {ckpt['train_config']['steps']}-step cap, "
+                f"asked for {self.cfg.steps}; only a run with a constant rate can change its cap, and not below "
+                "the steps it has done (choose another output directory or delete it)"
+            )
+        if self.world.main:  # the run is not finished any more: its completion marker goes
+            (self.out / "record.json").unlink(missing_ok=True)
+            _update_config(self.out, self.stored)
+        return stopped == "cap"
 
     def patience_ran_out(self) -> bool:
         """Early stopping: the run has waited long enough since its best validation (hmg.learn.stopping). Decided
@@ -495,6 +515,11 @@ def _same_run(stored: dict, current: dict, out: Path) -> bool:
         return {**defaults, **config, "init": str((base / init).resolve()) if init else None}
 
     return normal(stored, out) == normal(current, Path.cwd())
+
+
+def _update_config(out: Path, stored: dict) -> None:
+    config = json.loads((out / "config.json").read_text())
+    write_json(out / "config.json", config | {"train": stored}, indent=2)
 
 
 def _write_record(out: Path, record: dict) -> None:
