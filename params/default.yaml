@@ -91,6 +91,7 @@ calibration:
     - {patience: 4, patience_share: 0.5}
     - {patience: 4, patience_progress: 0.01}
     - {patience: 4, patience_progress: 0.02}
+    - {patience: 4, patience_trend: 0.03}   # the last half's trend predicts < 3 % (the check's tolerance) by 1.5 x
   tolerance: 0.03
   points:
     # Each point names the settings its family varies, so that it keeps its meaning once the scale's recipe

@@ -58,3 +58,23 @@ def test_a_rule_with_progress_waits_until_the_trend_has_flattened():
 
 def test_progress_alone_does_not_stop_a_run_without_patience():
     assert replay(StoppingRule(patience=0, progress=0.5), curve([1.0] * 50)) is None
+
+
+def test_a_rule_with_a_trend_waits_until_its_last_half_predicts_less_than_its_share():
+    """A curve like a / sqrt(t) + c with bumps: the straight line through MSE against log(step) over the last
+    half predicts the fall to 1.5 x the steps; the run stops once that is under `trend` of its best, where
+    patience alone stops on an early bump."""
+    from hmg.learn.stopping import predicted_fall
+
+    steps = [50 * (i + 1) for i in range(400)]
+    values = [(1 + 2 / (s / 50) ** 0.5) * (1.04 if i % 7 == 6 else 1.0) for i, s in enumerate(steps)]
+    rule = StoppingRule(patience=1, interval=50, trend=0.03)
+    r = replay(rule, list(zip(steps, values)))
+    at = steps.index(r["stop"])
+    assert predicted_fall(list(zip(steps, values))[: at + 1], 50) < 0.03 * r["best"]
+    assert predicted_fall(list(zip(steps, values))[:at], 50) >= 0.03 * min(values[:at])  # not one validation sooner
+    assert r["gain"] < 0.03  # and what going on finds agrees with the prediction, on a curve of that shape
+    assert replay(StoppingRule(patience=1, interval=50), list(zip(steps, values)))["stop"] < r["stop"]
+    flat = [(50 * (i + 1), 1.0) for i in range(10)]
+    assert predicted_fall(flat, 50) == pytest.approx(0.0, abs=1e-12) and predicted_fall(flat[:2], 50) == float("inf")
+    assert "trend predicts < 3%" in rule.name

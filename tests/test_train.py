@@ -312,19 +312,21 @@ def test_lp_ft_trains_the_head_alone_first_then_everything(tiny_runs, tmp_path):
     assert not torch.equal(probed["blocks.0.attn.key.weight"], tuned["blocks.0.attn.key.weight"])
 
 
-@pytest.mark.parametrize("rule", [(2, 1.0, 0.0), (2, 0.0, 0.05)], ids=["share", "progress"])
+@pytest.mark.parametrize(
+    "rule", [(2, 1.0, 0.0, 0.0), (2, 0.0, 0.05, 0.0), (2, 0.0, 0.0, 0.03)], ids=["share", "progress", "trend"]
+)
 def test_a_long_run_rule_stops_where_the_calibration_replays_it(tiny_runs, tmp_path, rule):
     """The training loop and `replay` (which the calibration runs on saved curves) are one rule."""
     from hmg.learn.stopping import StoppingRule, replay
 
     paths, _ = tiny_runs
-    patience, share, progress = rule
+    patience, share, progress, trend = rule
     args = f"--steps 400 --data small --fraction 0.5 --patience {patience} --patience-share {share}"
-    args = f"{args} --patience-progress {progress}".split()
+    args = f"{args} --patience-progress {progress} --patience-trend {trend}".split()
     assert run(paths, "scratch", *args, "--out", str(tmp_path / "run")) == 0
     record = json.loads((tmp_path / "run" / "record.json").read_text())
     val = [(e["step"], e["val_mse"]) for e in read_jsonl(tmp_path / "run" / "log.jsonl") if "val_mse" in e]
-    replayed = replay(StoppingRule(patience, share, 10, progress), val)
+    replayed = replay(StoppingRule(patience, share, 10, progress, trend), val)
     assert record["stopped"] == "patience" and record["steps"] >= (1 + share) * record["best_step"]
     assert (replayed["stop"], replayed["best step"], replayed["best"]) == (
         record["steps"],

@@ -183,15 +183,16 @@ class CalibrationConfig:
     """The calibration's pretraining runs (empty: one per seed); fine-tuning seed seeds[i] starts from
     pretrain_seeds[i mod their number], as HMG's seeds do in the study."""
     watch: dict = dataclasses.field(default_factory=dict)
-    """TrainConfig overrides (patience, patience_share, patience_progress, steps) under which the calibration's
-    pretraining and from-scratch runs train on past their best, so that the candidate stopping rules can be
-    replayed on their validation curves (the fine-tuning candidates train under the scale's own rule)."""
+    """TrainConfig overrides (patience, patience_share, patience_progress, patience_trend, steps) under which
+    the calibration's pretraining and from-scratch runs train on past their best, so that the candidate stopping
+    rules can be replayed on their validation curves (the fine-tuning candidates train under the scale's own
+    rule)."""
     pretrain_watch: dict = dataclasses.field(default_factory=dict)
     """TrainConfig overrides on top of `watch` for the pretraining runs (a lower `steps`: a curve that creeps on
     by a fraction of a percent would otherwise take the whole watch)."""
     stopping: tuple[dict, ...] = ()
-    """Candidate stopping rules ({patience, patience_share, patience_progress}), replayed on every calibration
-    run's curve."""
+    """Candidate stopping rules ({patience, patience_share, patience_progress, patience_trend}), replayed on
+    every calibration run's curve."""
     tolerance: float = 0.03
     """The stopping rule's check: a run continued for half as many steps again finds a best validation MSE at
     most this share lower."""
@@ -219,8 +220,8 @@ class CalibrationConfig:
         for i, rule in enumerate(self.stopping):
             require(
                 (
-                    set(rule) <= {"patience", "patience_share", "patience_progress"},
-                    f"stopping[{i}]: {rule}, expected patience, patience_share, patience_progress",
+                    set(rule) <= {"patience", "patience_share", "patience_progress", "patience_trend"},
+                    f"stopping[{i}]: {rule}, expected patience, patience_share, patience_progress, patience_trend",
                 )
             )
             check_section(TrainConfig, rule, f"stopping[{i}]")

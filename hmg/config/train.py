@@ -85,6 +85,11 @@ class TrainConfig:
     """Early stopping on a long run: the run also waits until its best validation MSE has fallen by less than
     this share over the last third of its steps (0.01: 1 %), so that it stops once its trend has flattened,
     not on a bump (hmg.learn.stopping)."""
+    patience_trend: float = 0.0
+    """Early stopping on a long run: the run also waits until a straight line through its validation MSE
+    against log(step), fitted on the last half of its steps, predicts a fall of less than this share of its
+    best by 1.5 x its steps (0.03: 3 %, the calibration's check), so that it stops once going on would gain
+    less than that (hmg.learn.stopping)."""
     snapshot_from: int = 0
     """Keep the weights at log-spaced steps, snapshot_from · 2^k up to the run's last step
     (snapshots/step-<s>.pt, each validated): the closed-loop learning curves; 0: none."""
@@ -129,7 +134,7 @@ class TrainConfig:
             *positive(self, "steps", "batch_size", "lr", "grad_clip"),
             *positive(self, "val_interval", "val_windows", "checkpoint_interval", "log_interval"),
             *at_least(self, 0, "warmup", "weight_decay", "obs_var_floor", "seed", "patience", "snapshot_from"),
-            *at_least(self, 0, "patience_share", "patience_progress", "head_first"),
+            *at_least(self, 0, "patience_share", "patience_progress", "patience_trend", "head_first"),
             *at_least(self, 1, "threads"),
             (0 <= self.min_lr_ratio <= 1, f"min_lr_ratio: {self.min_lr_ratio}, expected 0 <= ratio <= 1"),
             (all(0 <= b < 1 for b in self.betas), f"betas: {self.betas}, expected two values in [0, 1)"),

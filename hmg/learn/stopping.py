@@ -4,18 +4,27 @@ One rule for the training loop and for the calibration that chose it (which repl
 the validation curves of runs that trained on well past their best): a run stops at a validation step
 that lies `patience` validations and `share` of the best's step beyond its best validation, none of them
 better, and (with `progress`) once its best has fallen by less than that share over the last third of its
-steps. A fixed patience suits a short run; on a long one, whose validation MSE falls by less per few hundred
-steps than it wobbles, the wait grows with the steps it took to get there, or the run waits until its trend
-has flattened, so that it does not stop on a bump.
+steps, and (with `trend`) once the trend of its last half predicts less than that share over half as many
+steps again. A fixed patience suits a short run; on a long one, whose validation MSE falls by less per few
+hundred steps than it wobbles, the wait grows with the steps it took to get there, or the run waits until its
+trend has flattened, so that it does not stop on a bump.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 PROGRESS_WINDOW = 1 / 3
 """The share of its steps over which a run's progress is measured: the last third, as long as two thirds of
 the half-again that the calibration's check continues a stopped run for."""
+
+TREND_WINDOW = 1 / 2
+"""The share of its steps that a run's trend is fitted on: the last half, so that a plateau of a few
+validations between two descents does not read as the end (docs/decision-log.md, 2026-12-24)."""
+CHECK_SPAN = 1.5
+"""The calibration's check continues a stopped run to this multiple of its steps."""
 
 
 @dataclass(frozen=True)
@@ -29,6 +38,10 @@ class StoppingRule:
     progress: float = 0.0
     """The run also waits until its best validation MSE has fallen by less than this share over the last
     third of its steps (0: it does not)."""
+    trend: float = 0.0
+    """The run also waits until a straight line through its validation MSE against the log of the step, fitted
+    on the last half of its steps, predicts a fall of less than this share of its best by 1.5 x its steps, the
+    span of the calibration's check (0: it does not)."""
 
     def wait(self, best_step: int) -> float:
         """Steps a run waits after its best validation before it stops."""
@@ -43,10 +56,11 @@ class StoppingRule:
         best, best_step = min((mse, s) for s, mse in validations)  # ties: the earliest, as training keeps it
         if step - best_step < self.wait(best_step):
             return False
-        if not self.progress:
-            return True
-        earlier = [mse for s, mse in validations if s <= step * (1 - PROGRESS_WINDOW)]
-        return bool(earlier) and best >= (1 - self.progress) * min(earlier)
+        if self.progress:
+            earlier = [mse for s, mse in validations if s <= step * (1 - PROGRESS_WINDOW)]
+            if not earlier or best < (1 - self.progress) * min(earlier):
+                return False
+        return not self.trend or predicted_fall(validations, self.interval) < self.trend * best
 
     @property
     def name(self) -> str:
@@ -55,7 +69,22 @@ class StoppingRule:
             name += f" or {self.share:.0%} of the best's step, the longer"
         if self.progress:
             name += f", once the best fell by < {self.progress:.0%} over the last third"
+        if self.trend:
+            name += f", once the last half's trend predicts < {self.trend:.0%} by 1.5 x the steps"
         return name
+
+
+def predicted_fall(validations: list[tuple[int, float]], interval: int) -> float:
+    """How far the validation MSE falls from the last validation's step to CHECK_SPAN times it, by a least-squares
+    line through MSE against log(step) over the validations at `interval` in the last TREND_WINDOW of the steps
+    (inf: fewer than three of them, too few for a trend)."""
+    step = validations[-1][0]
+    recent = [(s, mse) for s, mse in validations if s >= step * (1 - TREND_WINDOW) and s % interval == 0]
+    if len(recent) < 3:
+        return float("inf")
+    x, y = np.log([s for s, _ in recent]), np.array([mse for _, mse in recent])
+    slope = np.polyfit(x, y, 1)[0]
+    return float(-slope * np.log(CHECK_SPAN))
 
 
 def replay(rule: StoppingRule, curve: list[tuple[int, float]]) -> dict | None:
@@ -66,7 +95,7 @@ def replay(rule: StoppingRule, curve: list[tuple[int, float]]) -> dict | None:
     for i, (step, _) in enumerate(curve):
         if rule.stops(curve[: i + 1]):
             best, best_step = min((mse, s) for s, mse in curve[: i + 1])
-            later = [m for s, m in curve if step < s <= 1.5 * step]
+            later = [m for s, m in curve if step < s <= CHECK_SPAN * step]
             after = min([best, *later])
             return {
                 "stop": step,
@@ -74,6 +103,6 @@ def replay(rule: StoppingRule, curve: list[tuple[int, float]]) -> dict | None:
                 "best": best,
                 "best by 1.5 x stop": after,
                 "gain": 1 - after / best,
-                "covered": curve[-1][0] >= 1.5 * step,
+                "covered": curve[-1][0] >= CHECK_SPAN * step,
             }
     return None

@@ -493,7 +493,7 @@ class Run:
 
 
 def stopping_rule(cfg: TrainConfig) -> StoppingRule:
-    return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval, cfg.patience_progress)
+    return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval, cfg.patience_progress, cfg.patience_trend)
 
 
 def _stored(cfg: TrainConfig, out: Path) -> dict:
