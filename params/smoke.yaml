@@ -31,7 +31,7 @@ calibration:
   prompts: 1
   watch: {patience: 2, patience_share: 1.0, steps: 40}
   pretrain_watch: {steps: 30}
-  stopping: [{patience: 2}, {patience: 2, patience_share: 0.5}, {patience: 2, patience_progress: 0.05}]
+  stopping: [{patience: 2}, {patience: 2, patience_share: 0.5}, {patience: 2, patience_progress: 0.05}, {patience: 2, patience_trend: 0.05}]
   points:
     - {regime: scratch, data: small, lr: 1.0e-3, seeds: [100]}  # a point's own seeds
     - {regime: scratch, data: small, lr: 3.0e-3, seeds: [100]}  # a second rate for it

@@ -53,12 +53,13 @@ def test_calibration_sweep_trains_measures_and_tabulates(tiny_runs, capsys):
     assert not rates.index.str.contains("steps 60").any()  # a point that sets more than its rate is no rate
     # The stopping rule is chosen on the curves the study follows: pretraining, the chosen rate's, the longer watch.
     stopping = pd.read_csv(figures / "calibration_stopping.csv")
-    assert list(stopping.runs) == [3, 3, 3] and stopping.chosen.sum() <= 1
+    assert list(stopping.runs) == [3, 3, 3, 3] and stopping.chosen.sum() <= 1
     checked = stopping["checked (curve reaches 1.5 x stop)"] == stopping.runs
     assert (checked | ~stopping.chosen).all()  # a stop the curve does not cover is no check passed
     assert stopping.rule.str.contains("over the last third").sum() == 1
+    assert stopping.rule.str.contains("trend predicts").sum() == 1
     per_run = pd.read_csv(figures / "calibration_stopping_runs.csv")
-    assert len(per_run) == 12 and (per_run.dropna().stop <= 60).all()  # every curve, the rate passed over too
+    assert len(per_run) == 16 and (per_run.dropna().stop <= 60).all()  # every curve, the rate passed over too
     assert (figures / "calibration.png").exists() and (figures / "calibration_stopping.png").exists()
     # A rerun reuses the finished runs and their saved episodes: nothing is trained or measured again.
     episodes = runs / "datasmall-head_first10-regimefinetune-s101" / "episodes-train-r0.npz"
