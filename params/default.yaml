@@ -25,17 +25,20 @@ data:
 # MoCapAct's own recipe (dropout 0.1, lr 3e-6, no schedule, millions of steps) is meant for 57 M
 # parameters on GPUs; at this size a GPT needs no dropout and lr 1e-3 (`make calibrate`, figures/calibration.md).
 # Every run: linear warm-up, then a constant rate, validated every 50 steps on 1024 fixed windows; it stops by
-# patience (early stopping) under a cap of 20000 steps that no run of the default scale reaches, and its best
-# checkpoint is the one evaluated (the stopping rule: `make calibrate`, figures/calibration_stopping.md). Each
-# run keeps its weights at steps 50 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time,
-# 1 thread each, the longest first.
+# the rule that `make calibrate` chose on pretraining's and MoCapAct-Large's curves (figures/calibration_stopping.md):
+# patience 4, once a straight line through the last half's validation MSE against log(step) predicts less than
+# 3 % more by 1.5 x the steps. The cap of 48000 steps is twice the calibration's latest stop (23800); a run that
+# reaches it says so in the models tables. The best checkpoint is the one evaluated. Each run keeps its weights at
+# steps 50 · 2^k for the closed-loop learning curves. Runs train study.jobs at a time, 1 thread each, the
+# longest first.
 train:
   common: {preset: tiny, dropout: 0.0, batch_size: 64, lr: 1.0e-3, schedule: constant, warmup: 100,
-           weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, snapshot_from: 50,
-           checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1, steps: 20000}
+           weight_decay: 0.1, val_interval: 50, val_windows: 1024, patience: 4, patience_trend: 0.03,
+           snapshot_from: 50, checkpoint_interval: 250, obs_var_floor: 1.0e-4, threads: 1, steps: 48000}
   pretrain: {data: large}
-  finetune: {data: small, lr: 1.0e-3, warmup: 20, freeze: none, head_first: 200}
-  # make calibrate: the longest mean episode on the training behaviours (figures/calibration_candidates.md)
+  finetune: {data: small, lr: 3.0e-4, warmup: 20, freeze: none, head_first: 0}
+  # make calibrate: the longest mean episode on the training behaviours (figures/calibration_candidates.md):
+  # full fine-tuning at lr 3e-4 (5.80 s over 3 seeds, sd 1.71; LP-FT 5.47, lr 1e-3 5.21, the head alone 3.85)
   scratch: {data: large}                    # Large, Small, the memoryless model and the scaling curve
 # Motion completion (MoCapAct's protocol): random start frame, 32 expert prompt steps, then the policy
 # until it falls or 500 steps (15 s, prompt included).
