@@ -14,7 +14,8 @@ from h5_fixtures import TRANSITIONS, write_dataset, write_long_clips
 
 from hmg.__main__ import main
 from hmg.config import TrainConfig
-from hmg.learn.train import World, datasets
+from hmg.learn.step import World
+from hmg.learn.train import datasets
 from hmg.mocapact import h5 as h5layout
 from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import DataError

@@ -12,7 +12,7 @@ from hmg.config import RolloutConfig, TrainConfig
 from hmg.evaluate import rollout as R
 from hmg.evaluate.records import load_meta, load_records, record_path, save_records, saved_records
 from hmg.learn.checkpoint import load_checkpoint
-from hmg.learn.train import window_predictions
+from hmg.learn.step import window_predictions
 from hmg.mocapact.cache import WindowDataset, build_cache
 from hmg.mocapact.dataset import clip_frames, describe, read_split
 

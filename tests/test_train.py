@@ -290,7 +290,8 @@ def test_early_stopping_ends_at_patience_keeps_snapshots_and_resumes_the_same(ti
 
 def test_constant_schedule_warms_up_then_holds():
     from hmg.config import TrainConfig
-    from hmg.learn.train import is_snapshot, learning_rate
+    from hmg.learn.checkpoint import is_snapshot
+    from hmg.learn.step import learning_rate
 
     cfg = TrainConfig(schedule="constant", lr=1e-3, warmup=10, steps=100, snapshot_from=25)
     assert learning_rate(cfg, 0) == pytest.approx(1e-4) and learning_rate(cfg, 9) == pytest.approx(1e-3)

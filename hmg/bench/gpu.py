@@ -1,7 +1,7 @@
 """The paper scale on one GPU (`python -m hmg gpu-check`, `make gpu-check`): what MoCapAct's 57 M-parameter
 GPT costs to train and to run as a controller, measured in one short, time-boxed command.
 
-Training: the project's own optimiser step (`hmg.learn.train.train_step`: the paper scale's loss,
+Training: the project's own optimiser step (`hmg.learn.step.train_step`: the paper scale's loss,
 `gaussian_nll`, AdamW with MoCapAct's parameter groups, betas and weight decay, gradient clipping, the
 finite-loss check) on random inputs of the real shapes, (B, 32, 206) observations and (B, 32, 56)
 actions, already on the device: data loading is not included. Four variants: fp32 and bf16 autocast,
@@ -30,7 +30,7 @@ from hmg.config import TrainConfig, load_params
 from hmg.io import write_json, write_text
 from hmg.learn.checkpoint import save_checkpoint
 from hmg.learn.model import GPT, preset
-from hmg.learn.train import mixed_precision, train_step
+from hmg.learn.step import mixed_precision, train_step
 from hmg.mocapact.layout import ACT_DIM, CONTEXT, CONTROL_TIMESTEP, OBS_DIM
 from hmg.paths import ROOT
 
