@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from hmg.config.checks import at_least, check_section, counts, distinct, positive, require
-from hmg.config.train import TrainConfig
+from hmg.config.train import STOPPING_FIELDS, TrainConfig
 from hmg.mocapact.layout import CONTEXT
 from hmg.mocapact.observations import OBSERVATION_SETS
 
@@ -220,8 +220,8 @@ class CalibrationConfig:
         for i, rule in enumerate(self.stopping):
             require(
                 (
-                    set(rule) <= {"patience", "patience_share", "patience_progress", "patience_trend"},
-                    f"stopping[{i}]: {rule}, expected patience, patience_share, patience_progress, patience_trend",
+                    set(rule) <= set(STOPPING_FIELDS),
+                    f"stopping[{i}]: {rule}, expected {', '.join(STOPPING_FIELDS)}",
                 )
             )
             check_section(TrainConfig, rule, f"stopping[{i}]")

@@ -17,6 +17,10 @@ GPT_PRESETS = ("nano", "tiny", "micro", "mini", "paper")
 REGIMES = ("pretrain", "finetune", "scratch")
 
 
+STOPPING_FIELDS = ("patience", "patience_share", "patience_progress", "patience_trend")
+"""The TrainConfig fields that make a run's stopping rule (hmg.learn.stopping.StoppingRule.of)."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run (`params/<scale>.yaml` train.common, then train.<regime>, then the command line)."""

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hmg.config.train import STOPPING_FIELDS
+
 PROGRESS_WINDOW = 1 / 3
 """The share of its steps over which a run's progress is measured: the last third, as long as two thirds of
 the half-again that the calibration's check continues a stopped run for."""
@@ -42,6 +44,12 @@ class StoppingRule:
     """The run also waits until a straight line through its validation MSE against the log of the step, fitted
     on the last half of its steps, predicts a fall of less than this share of its best by 1.5 x its steps, the
     span of the calibration's check (0: it does not)."""
+
+    @classmethod
+    def of(cls, settings: dict, interval: int) -> StoppingRule:
+        """The rule of a run's settings (a TrainConfig's STOPPING_FIELDS, as a dict; absent: off)."""
+        patience, share, progress, trend = (settings.get(f, 0) for f in STOPPING_FIELDS)
+        return cls(patience, share, interval, progress, trend)
 
     def wait(self, best_step: int) -> float:
         """Steps a run waits after its best validation before it stops."""

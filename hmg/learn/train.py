@@ -32,6 +32,7 @@ import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from hmg.config import TrainConfig
+from hmg.config.train import STOPPING_FIELDS
 from hmg.io import read_jsonl, reclaim_temporaries, write_json, write_text
 from hmg.learn.checkpoint import (
     TrainingError,
@@ -220,7 +221,7 @@ class Run:
                 f"{self.last}: this directory holds a run with another configuration; "
                 "choose another output directory or delete it"
             )
-        reopened = stored["steps"] != self.cfg.steps and self._cap_changes(ckpt)
+        reopened = stored["steps"] != self.cfg.steps and self._take_new_cap(ckpt)
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.step, self.best = ckpt["step"], tuple(ckpt["best"])
@@ -232,7 +233,7 @@ class Run:
             _write_record(self.out, ckpt["record"])
         return ckpt["record"]
 
-    def _cap_changes(self, ckpt: dict) -> bool:
+    def _take_new_cap(self, ckpt: dict) -> bool:
         """A run whose cap changed since `ckpt`: the same run under its new cap (with a constant rate the cap
         changes none of the steps before it), or refused. True: a run that ended at its old cap goes on (the
         calibration's watch, lengthened)."""
@@ -374,7 +375,7 @@ class Run:
 
 
 def stopping_rule(cfg: TrainConfig) -> StoppingRule:
-    return StoppingRule(cfg.patience, cfg.patience_share, cfg.val_interval, cfg.patience_progress, cfg.patience_trend)
+    return StoppingRule.of({f: getattr(cfg, f) for f in STOPPING_FIELDS}, cfg.val_interval)
 
 
 def _stored(cfg: TrainConfig, out: Path) -> dict:

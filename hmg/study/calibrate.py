@@ -275,16 +275,7 @@ def stopping_table(study: Study, runs: list[tuple[dict, int]], passed_over: set[
         config, _, log = _read(run_dir(study, point, seed))
         curves[(_label(point), seed)] = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
     interval = config["train"]["val_interval"]
-    rules = [
-        StoppingRule(
-            r.get("patience", 0),
-            r.get("patience_share", 0.0),
-            interval,
-            r.get("patience_progress", 0.0),
-            r.get("patience_trend", 0.0),
-        )
-        for r in section.stopping
-    ]
+    rules = [StoppingRule.of(r, interval) for r in section.stopping]
     followed = {key: curve for key, curve in curves.items() if key[0] not in passed_over}
     rows, per_rule = [], []
     for rule in rules:
