@@ -1,6 +1,7 @@
 # hmg: every expensive step is a file target, so nothing reruns needlessly.
 #   make                 the environment, then the default study: every figure and table (make figures)
 #   make extras          the study with the analyses beyond the paper's (the default scale leaves them out)
+#   make extras-NAME     the study with one of them (history, contexts, reduced_observations, history_dropout, rival, scaling)
 #   make test            lint, format check and the test suite (it also executes every notebook at smoke scale)
 #   make figures SCALE=smoke|default|rehearsal|paper [SEEDS=0,1,2] [MOCAPACT=DIR]
 #   make help            all targets
@@ -28,12 +29,13 @@ all: figures
 help:
 	@echo "make env | test | data | standin | locomotion | pretrain | models | ablation | durability | history | metrics |"
 	@echo "     qualitative |"
-	@echo "     figures (the study) | extras (the study with the analyses beyond the paper's) | calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
+	@echo "     figures (the study) | extras (the study with the analyses beyond the paper's) | extras-NAME (with one of them) |"
+	@echo "     calibrate (the recipe sweep) | verify [REFERENCE=DIR] (a rerun against the"
 	@echo "     committed figures) | divergence | lab (JupyterLab) | bench | bench-levers (training steps/s) | lock |"
 	@echo "     bench-stream DIRS=\"DIR ...\" [WORKERS=\"1 2 4\"] [STREAM_TMP=DIR] (window-cache build GB/s and peak RSS) |"
 	@echo "     clean | clean-data | gpu-check (the paper-scale GPT on one GPU: make gpu-check [PY=python3] [GPU_ARGS=...])"
 	@echo "variables: SCALE=smoke|default|rehearsal|paper (now $(SCALE)), SEEDS=0,1,2, MOCAPACT=DIR (paper scale),"
-	@echo "     EXTRAS=1 (the analyses beyond the paper's; now '$(EXTRAS)')"
+	@echo "     EXTRAS=all|NAME,NAME (the analyses beyond the paper's: $(EXTRA_NAMES); now '$(EXTRAS)')"
 
 env: $(ENV)
 $(ENV): environment.lock pyproject.toml
@@ -74,18 +76,28 @@ endif
 # runs/<scale>/notebooks/; its steps reuse what earlier runs left (finished training runs, saved
 # evaluation records), so a second `make figures` reruns nothing. A copy to read goes beside the figures
 # (figures/notebooks/ for the default scale, committed: `python -m hmg publish`).
-# The analyses beyond the paper's (the history study, the memoryless GPT, IDM-Large, the scaling curve's other
-# sizes from scratch) run where EXTRAS is set: by default where the scale's study.extras is (not the default
-# scale); `make extras` runs the whole study with them, on the same runs. A change of EXTRAS reruns the notebooks
-# (their stamp), which reuse every finished run and saved evaluation.
-NB_DIR    := $(RUNS)/notebooks
-EXTRAS    ?= $(if $(shell grep -E '^ +extras: *false' params/$(SCALE).yaml),,1)
-NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability $(if $(EXTRAS),06_history) 07_metrics \
-             08_qualitative
-MODE      := $(RUNS)/.extras-$(if $(EXTRAS),on,off)
+# The analyses beyond the paper's (hmg.config.EXTRA_ANALYSES: the history study, its arms, the rival IDM-Large,
+# the scaling curve's other sizes from scratch) run where EXTRAS names them (all: every one): by default where
+# the scale's study.extras is not false (not the default scale). `make extras` runs the whole study with them all,
+# `make extras-NAME` with one, on the same runs. A change of EXTRAS reruns the notebooks (their stamp), which
+# reuse every finished run and saved evaluation.
+NB_DIR      := $(RUNS)/notebooks
+EXTRA_NAMES := history contexts reduced_observations history_dropout rival scaling
+HISTORY     := history contexts reduced_observations history_dropout
+comma       := ,
+space       := $(subst ,, )
+EXTRAS      ?= $(if $(shell grep -E '^ +extras: *false' params/$(SCALE).yaml),,all)
+EXTRA_LIST  := $(sort $(subst $(comma), ,$(EXTRAS)))
+ifneq ($(filter-out all $(EXTRA_NAMES),$(EXTRA_LIST)),)
+$(error EXTRAS=$(EXTRAS): expected all or names of $(EXTRA_NAMES), separated by commas)
+endif
+NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability \
+             $(if $(filter all $(HISTORY),$(EXTRA_LIST)),06_history) 07_metrics 08_qualitative
+MODE      := $(RUNS)/.extras-$(if $(EXTRA_LIST),$(subst $(space),+,$(EXTRA_LIST)),off)
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
-NB_PARAMS  = -p scale $(SCALE) -p progress False -p extras $(if $(EXTRAS),True,False) \
+NB_PARAMS  = -p scale $(SCALE) -p progress False \
+             $(if $(filter all,$(EXTRA_LIST)),-p extras True,$(if $(EXTRA_LIST),-y "extras: [$(subst $(space),$(comma)$(space),$(EXTRA_LIST))]",-p extras False)) \
              $(if $(SEEDS),-y "seeds: [$(SEEDS)]")
 # The notebooks run on every module but the command line, the benchmarks, the recipe sweep, the rerun check and
 # the publishing of executed notebooks.
@@ -119,7 +131,9 @@ metrics:     $(NB_DIR)/07_metrics.ipynb
 qualitative: $(NB_DIR)/08_qualitative.ipynb
 figures:     $(foreach n,$(NOTEBOOKS),$(NB_DIR)/$(n).ipynb)
 extras:
-	$(MAKE) figures EXTRAS=1
+	$(MAKE) figures EXTRAS=all
+extras-%:
+	$(MAKE) figures EXTRAS=$*
 
 # Every locomotion family with the stepping expert it ships with, measured without writing a dataset
 # (figures/locomotion_quality.*; a family that passes goes into params/<scale>.yaml, which lists what ships);

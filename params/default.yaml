@@ -64,8 +64,8 @@ study:
   scaling_rollouts: [0.5, 1, 2, 10, 20]
   finetune_rollouts: [0.5, 1, 2]
   scaling_stress: false      # the curve on the paper's protocol; the stress protocol on the claims' models only
-  # make: the paper's analyses alone, so that a fresh clone's make fits a working session; make extras: the
-  # history study, the memoryless GPT, IDM-Large and the scaling curve's other sizes from scratch too.
+  # make: the paper's analyses alone; the others one target each (make extras-history, -contexts,
+  # -reduced_observations, -history_dropout, -rival, -scaling), make extras all of them (EXTRAS=all).
   extras: false
   # Does the history help? The GPT on Large at contexts 1 (Memoryless-Large), 4, 16 (one seed each) and 32
   # (MoCapAct-Large), and MoCapAct-Large cut to 1, 4 and 16 without training; the memoryless GPT, MoCapAct-Large

@@ -227,6 +227,7 @@ def test_every_notebook_runs_at_smoke_scale(tmp_path):
             run()
     report = (figures / "REPORT.md").read_text()
     assert "## Beyond the paper (`make extras`)" in report and "## Does the history help" not in report
+    assert "- `make extras-rival`: IDM-Large" in report and "- `make extras-history_dropout`" in report
     assert "## The rival" not in report and "Memoryless-Large" not in pd.read_csv(figures / "models.csv").model.values
     assert set(pd.read_csv(figures / "models_scaling.csv").model) == {
         "pretrain", "MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG"

@@ -1,6 +1,7 @@
 """The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
 
 import json
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -8,10 +9,10 @@ import pandas as pd
 import pytest
 
 from hmg.__main__ import main
-from hmg.config import REGIMES, DataConfig, Params, StudyConfig, load_params
+from hmg.config import EXTRA_ANALYSES, REGIMES, DataConfig, Params, StudyConfig, load_params
 from hmg.mocapact.dataset import read_split
-from hmg.paths import RunPaths
-from hmg.study import MAIN, ModelSpec, Study
+from hmg.paths import ROOT, RunPaths
+from hmg.study import MAIN, ModelSpec, Study, open_study
 from hmg.study.calibrate import pretraining_seed
 from hmg.study.claims import Claims
 from hmg.study.history import history_names
@@ -94,9 +95,49 @@ def test_without_extras_the_study_is_the_papers_analyses():
     assert paper.scaling_names("finetune") == full.scaling_names("finetune") == ["HMG-quarter", "HMG-half", "HMG"]
     assert scaling_names(paper) == ["MoCapAct-Small", "MoCapAct-Large", "HMG-quarter", "HMG-half", "HMG"]
     assert history_names(paper) == [] and "Context-8" in history_names(full)
-    full.require_extras("06_history")
-    with pytest.raises(ValueError, match=r"06_history: an analysis beyond the paper's.*`make extras`"):
-        paper.require_extras("06_history")
+    full.require_extra("history", "06_history")
+    with pytest.raises(ValueError, match=r"06_history: the history study.*beyond the paper's.*`make extras-history`"):
+        paper.require_extra("history", "06_history")
+
+
+def test_each_analysis_beyond_the_papers_is_an_opt_in_of_its_own(tmp_path):
+    study = StudyConfig(
+        scaling_rollouts=(2, 4, 10, 40), finetune_rollouts=(1, 2, 4), context_lengths=(1, 8, 32), context_cuts=(4,),
+        reduced_observations="no_activation", history_dropout=0.5,
+    )  # fmt: skip
+    data = DataConfig(small_rollouts=2, large_rollouts=20)
+    with_extras = lambda *names: Study(  # noqa: E731
+        Params("default", study=replace(study, extras=names), data=data), RunPaths.for_scale("x")
+    )
+    rival = with_extras("rival")
+    assert rival.compared_models() == [*MAIN, "IDM-Large"] and history_names(rival) == []
+    assert scaling_names(rival)[-1] == "IDM-Large" and "Scratch-10" not in scaling_names(rival)
+    assert "Scratch-10" in scaling_names(with_extras("scaling")) and "IDM-Large" not in scaling_names(with_extras())
+    # The history study alone: the memoryless GPT and the cuts, not the arms; an arm brings the study with it.
+    history = with_extras("history")
+    assert history.compared_models() == [*MAIN, "Memoryless-Large"]
+    assert history_names(history) == ["MoCapAct-Large", "Memoryless-Large"] and history.config.context_cuts == (4,)
+    dropout = with_extras("history_dropout")
+    assert dropout.config.extras == ("history", "history_dropout")
+    assert history_names(dropout) == ["MoCapAct-Large", "Memoryless-Large", "History-dropout-Large"]
+    assert "Context-8" in history_names(with_extras("contexts")) and "Context-8" not in history.models
+    assert history_names(with_extras("reduced_observations"))[2:] == [
+        f"{n}-no_activation" for n in ("MoCapAct-Large", "Memoryless-Large", "HMG")
+    ]
+    assert replace(study, extras=True).extras == replace(study, extras=tuple(EXTRA_ANALYSES)).extras
+    with pytest.raises(ValueError, match="extras: .'rivel',., expected true, false or distinct names of history"):
+        replace(study, extras=("rivel",))
+    with pytest.raises(ValueError, match="analysis 'rivel': expected one of history"):
+        study.includes("rivel")
+    # The notebooks' parameter: True, False, None or names.
+    assert open_study("smoke", tmp_path / "runs", ["scaling", "rival"]).config.extras == ("rival", "scaling")
+    with pytest.raises(ValueError, match=r"extras: 'rival', expected True \(every analysis beyond the paper's\)"):
+        open_study("smoke", tmp_path / "runs", "rival")
+    with pytest.raises(ValueError, match="extras: .'rivel',., expected"):
+        open_study("smoke", tmp_path / "runs", ["rivel"])
+    # The Makefile's names (EXTRAS, make extras-NAME) are these.
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^EXTRA_NAMES\s*:= (.*)$", makefile, re.M).group(1).split() == list(EXTRA_ANALYSES)
 
 
 def test_the_scaling_curve_takes_the_stress_protocol_only_where_the_scale_asks():

@@ -11,7 +11,7 @@ from hmg.config.checks import at_least, build_config, check_section, positive, r
 from hmg.config.data import FAMILIES, IN_PLACE_FAMILIES, LOCOMOTION_FAMILIES, DataConfig
 from hmg.config.options import add_arguments, field_docs
 from hmg.config.params import SECTIONS, Params, load_params, params_file
-from hmg.config.study import CalibrationConfig, RolloutConfig, StudyConfig
+from hmg.config.study import EXTRA_ANALYSES, CalibrationConfig, RolloutConfig, StudyConfig
 from hmg.config.train import (
     BUDGET_DIVISOR,
     GPT_PRESETS,
@@ -24,6 +24,7 @@ from hmg.config.train import (
 
 __all__ = [
     "BUDGET_DIVISOR",
+    "EXTRA_ANALYSES",
     "FAMILIES",
     "GPT_PRESETS",
     "IN_PLACE_FAMILIES",

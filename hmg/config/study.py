@@ -50,6 +50,21 @@ class RolloutConfig:
         )
 
 
+# The analyses beyond the paper's, each an opt-in of its own (StudyConfig.extras), in the order the study runs them.
+EXTRA_ANALYSES = {
+    "history": "the history study (notebook 06): the memoryless GPT, MoCapAct-Large's context cut without training, "
+    "the copycat measures",
+    "contexts": "the context curve's other trained contexts (study.context_lengths: Context-<k>)",
+    "reduced_observations": "MoCapAct-Large, the memoryless GPT and HMG trained again on the reduced observation set "
+    "(study.reduced_observations)",
+    "history_dropout": "MoCapAct-Large trained with history dropout (study.history_dropout)",
+    "rival": "IDM-Large, the GPT cloned on an inverse-dynamics model's labels of Large",
+    "scaling": "the scaling curve's sizes from scratch other than Small and Large (study.scaling_rollouts)",
+}
+HISTORY_ARMS = ("contexts", "reduced_observations", "history_dropout")
+"""The history study's extra arms: each needs the history study itself."""
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """`params/<scale>.yaml` study: seeds, training parallelism, and the evaluation protocols."""
@@ -110,16 +125,16 @@ class StudyConfig:
     history_dropout: float = 0.0
     """The remedy against copying the past: MoCapAct-Large trained with this history dropout
     (`History-dropout-Large`); 0: none."""
-    extras: bool = True
-    """The analyses that the paper does not make: the history study (the memoryless GPT, the context curve,
-    the reduced observation set, history dropout), the rival IDM-Large, and the scaling curve's from-scratch
-    sizes other than Small and Large. False: the paper's analyses alone (the default scale's `make`;
-    `make extras` runs the study with them)."""
+    extras: bool | tuple[str, ...] = True
+    """The analyses that the paper does not make (EXTRA_ANALYSES), by name: true all, false none (the paper's
+    analyses alone: the default scale's `make`; `make extras` runs them all, `make extras-<name>` one). A history
+    arm implies `history`; an arm left out is as if its field were unset (`in_effect`)."""
     scaling_stress: bool = True
     """Every size of the scaling curve through the stress protocol too (False: the curve on the paper's
     protocol alone; the stress protocol still runs on the models that the claims compare)."""
 
     def __post_init__(self):
+        self._name_extras()
         require(
             *(
                 (len(v) > 0 and distinct(v) and min(v) >= 0, f"{k}: {v}, expected distinct seeds >= 0")
@@ -162,6 +177,39 @@ class StudyConfig:
                 len(self.long_splits) > 0 and set(self.long_splits) <= {"train", "val"},
                 f"long_splits: {self.long_splits}, expected some of train, val",
             ),
+        )
+
+    def _name_extras(self) -> None:
+        """`extras` as the tuple of the analyses' names, in EXTRA_ANALYSES' order, `history` added to an arm."""
+        names = tuple(EXTRA_ANALYSES) if self.extras is True else () if self.extras is False else self.extras
+        unknown = [n for n in names if not (isinstance(n, str) and n in EXTRA_ANALYSES)]
+        require(
+            (
+                not unknown and distinct(names),
+                f"extras: {self.extras!r}, expected true, false or distinct names of {', '.join(EXTRA_ANALYSES)}",
+            )
+        )
+        if set(names) & set(HISTORY_ARMS):
+            names = (*names, "history")
+        object.__setattr__(self, "extras", tuple(n for n in EXTRA_ANALYSES if n in names))
+
+    def includes(self, analysis: str) -> bool:
+        """Whether the study runs this analysis beyond the paper's (a name of EXTRA_ANALYSES)."""
+        if analysis not in EXTRA_ANALYSES:
+            raise ValueError(f"analysis {analysis!r}: expected one of {', '.join(EXTRA_ANALYSES)}")
+        return analysis in self.extras
+
+    def in_effect(self) -> StudyConfig:
+        """This config as the study runs it: the fields of the history study's parts that `extras` leaves out
+        unset (no history study: no context curve, no cuts; no `contexts`: the curve's ends 1 and 32 alone)."""
+        history = self.includes("history")
+        contexts = self.context_lengths if self.includes("contexts") else (1, CONTEXT)
+        return dataclasses.replace(
+            self,
+            context_lengths=tuple(k for k in self.context_lengths if k in contexts) if history else (),
+            context_cuts=self.context_cuts if history else (),
+            reduced_observations=self.reduced_observations if self.includes("reduced_observations") else None,
+            history_dropout=self.history_dropout if self.includes("history_dropout") else 0.0,
         )
 
 

@@ -38,9 +38,9 @@ DECODER_WINDOWS = 20_000  # training windows that fit the activation-only predic
 
 def history_names(study: Study) -> list[str]:
     """Every model that the history study trains or reads: the curve's, the ablation's, the remedy's (none
-    without study.extras)."""
+    where study.extras leaves the history study out)."""
     cfg, names = study.config, []
-    if not cfg.extras:
+    if not cfg.includes("history"):
         return []
     if cfg.context_lengths or cfg.context_cuts or cfg.reduced_observations or cfg.history_dropout:
         names = [LARGE, MEMORYLESS]
@@ -57,7 +57,7 @@ def evaluate_history(study: Study, seeds=None, progress: bool = True) -> dict:
     """The paper's protocol on validation behaviours for every history model, and for MoCapAct-Large with its
     history cut (keyed `cut_name`)."""
     records = evaluate_models(study, history_names(study), seeds, ("val",), progress)
-    for k in study.config.context_cuts if study.config.extras else ():
+    for k in study.config.context_cuts:
         records.update(evaluate_models(study, [LARGE], seeds, ("val",), progress, context=k))
     return records
 

@@ -9,7 +9,7 @@ from functools import cached_property
 import numpy as np
 import pandas as pd
 
-from hmg.config import LOCOMOTION_FAMILIES
+from hmg.config import EXTRA_ANALYSES, LOCOMOTION_FAMILIES
 from hmg.evaluate import metrics
 from hmg.io import write_text
 from hmg.mocapact.layout import CONTEXT
@@ -55,9 +55,9 @@ class _Inputs:
         path = self.study.figures / f"{name}.md"
         return path.read_text() if path.exists() else ""
 
-    def extras(self, *names: str) -> dict[str, str]:
-        """The tables of the analyses beyond the paper's, where this run made them (study.extras)."""
-        return {n: self.read(n) for n in names} if self.study.config.extras else {}
+    def extras(self, analysis: str, *names: str) -> dict[str, str]:
+        """The tables of an analysis beyond the paper's, where this run made it (study.extras)."""
+        return {n: self.read(n) for n in names} if self.study.config.includes(analysis) else {}
 
     @property
     def scores_compare(self) -> bool:
@@ -83,8 +83,8 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
         *_curves(x, claims),
         *_stress_protocol(x, claims),
         *_prediction_scores(x),
-        *history.report_section(x.study, claims, x.extras("context", "copycat")),
-        *pseudo.report_section(x.study, claims, x.records, x.extras("idm")),
+        *history.report_section(x.study, claims, x.extras("history", "context", "copycat")),
+        *pseudo.report_section(x.study, claims, x.records, x.extras("rival", "idm")),
         *_opt_in(x),
         "## The paper's claims, and ours",
         "",
@@ -112,17 +112,18 @@ def write_report(study: Study, records: dict, scores: pd.DataFrame | None = None
 
 
 def _opt_in(x: _Inputs) -> list[str]:
-    """Without study.extras: where the analyses beyond the paper's are."""
-    if x.study.config.extras:
+    """Where study.extras leaves analyses beyond the paper's out: which, and the targets that make them."""
+    left_out = [n for n in EXTRA_ANALYSES if not x.study.config.includes(n)]
+    if not left_out:
         return []
     return [
         "## Beyond the paper (`make extras`)",
         "",
-        "This run made the paper's analyses alone (`study.extras: false`). The history study (the memoryless "
-        "GPT, the context curve, the reduced observation set, history dropout), the rival IDM-Large and the "
-        "scaling curve's other sizes from scratch, with their claims, come from `make extras`, which runs the "
-        "whole study on the same runs (`figures/notebooks/06_history.ipynb`, `context.md`, `copycat.md`, "
-        "`idm.md`, `scaling.md`).",
+        f"This run leaves out {len(left_out)} of the {len(EXTRA_ANALYSES)} analyses beyond the paper's (study.extras: "
+        f"{list(x.study.config.extras)}). Each, with its claims, has a target that runs the paper's analyses and it "
+        "on the same runs; `make extras` runs them all, reusing what those trained and evaluated:",
+        "",
+        *(f"- `make extras-{n}`: {EXTRA_ANALYSES[n]}" for n in left_out),
         "",
     ]
 

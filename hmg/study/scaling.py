@@ -35,8 +35,8 @@ def transitions(study: Study, spec: ModelSpec) -> int:
 
 
 def scaling_names(study: Study) -> list[str]:
-    """Every model of the curve, scratch sizes first, the rival last (with study.extras)."""
-    return [n for regime in REGIMES for n in study.scaling_names(regime)] + [RIVAL] * study.config.extras
+    """Every model of the curve, scratch sizes first, the rival last (where study.extras includes it)."""
+    return [n for regime in REGIMES for n in study.scaling_names(regime)] + [RIVAL] * study.config.includes("rival")
 
 
 def action_data(study: Study, name: str) -> ModelSpec:

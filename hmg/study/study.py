@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hmg.config import (
+    EXTRA_ANALYSES,
     Params,
     RolloutConfig,
     StudyConfig,
@@ -76,9 +77,10 @@ class Study:
     params: Params
     paths: RunPaths
 
-    @property
+    @functools.cached_property
     def config(self) -> StudyConfig:
-        return self.params.study
+        """The scale's study section as this study runs it (StudyConfig.in_effect: the parts left out unset)."""
+        return self.params.study.in_effect()
 
     @property
     def scale(self) -> str:
@@ -148,25 +150,28 @@ class Study:
         return _files_rollouts(self.paths.dataset(name).resolve())
 
     def scaling_names(self, regime: str) -> list[str]:
-        """The scaling curve's models of a regime, smallest set first (without study.extras, from scratch
-        only MoCapAct-Small and MoCapAct-Large, the paper's)."""
+        """The scaling curve's models of a regime, smallest set first (from scratch only MoCapAct-Small and
+        MoCapAct-Large, the paper's, unless study.extras includes `scaling`)."""
         sizes = self.config.scaling_rollouts if regime == "scratch" else self.config.finetune_rollouts
         by_spec = {spec: name for name, spec in self.models.items()}
         names = [by_spec[self.sized(regime, r)] for r in sorted(sizes)]
-        return names if self.config.extras or regime != "scratch" else [n for n in names if n in MAIN]
+        return names if self.config.includes("scaling") or regime != "scratch" else [n for n in names if n in MAIN]
 
-    def require_extras(self, step: str) -> None:
-        """Refuse a step that belongs to the analyses beyond the paper's where this study leaves them out."""
-        if not self.config.extras:
+    def require_extra(self, analysis: str, step: str) -> None:
+        """Refuse a step that belongs to an analysis beyond the paper's where this study leaves it out."""
+        if not self.config.includes(analysis):
             raise ValueError(
-                f"{step}: an analysis beyond the paper's, which scale {self.scale!r} leaves out (study.extras: "
-                "false): run it with `make extras`, or with the notebook parameter extras=True"
+                f"{step}: {EXTRA_ANALYSES[analysis]}, an analysis beyond the paper's, which this run leaves out "
+                f"(scale {self.scale!r}, study.extras: {list(self.config.extras)}): run it with "
+                f"`make extras-{analysis}` (or `make extras`, every analysis), or the notebook parameter "
+                f"extras=[{analysis!r}]"
             )
 
     def compared_models(self) -> list[str]:
         """The models that the episode-length, stress and metric tables compare: HMG and the two baselines,
-        and with study.extras the memoryless GPT and the rival IDM-Large."""
-        return [*MAIN, *(("Memoryless-Large", RIVAL) if self.config.extras else ())]
+        then the memoryless GPT (with the history study) and the rival IDM-Large (study.extras)."""
+        cfg = self.config
+        return [*MAIN, *["Memoryless-Large"] * cfg.includes("history"), *[RIVAL] * cfg.includes("rival")]
 
     def release_episodes(self, clips, cfg: RolloutConfig, whole: bool = False) -> dict:
         """`evaluate`'s plan on linked MoCapAct data (`plan_release`: MoCapAct's clip experts or replayed
@@ -270,15 +275,19 @@ class Study:
         return clip_frames(data_dir, [c for split in splits for c in read_split(data_dir, split)])
 
 
-def open_study(scale: str, runs: str | None = None, extras: bool | None = None) -> Study:
+def open_study(scale: str, runs: str | None = None, extras: bool | list[str] | None = None) -> Study:
     """The study of a scale (or of a params file), its runs under `runs` (default: runs/); `extras` overrides
-    the scale's study.extras (the analyses beyond the paper's)."""
+    the scale's study.extras (the analyses beyond the paper's: True all, False none, or a list of their names)."""
     if runs is not None and not isinstance(runs, (str, Path)):
         raise ValueError(f"runs: {runs!r}, expected a directory (None: runs/)")
-    if extras is not None and not isinstance(extras, bool):
-        raise ValueError(f"extras: {extras!r}, expected True, False or None (the scale's study.extras)")
+    if not (extras is None or isinstance(extras, (bool, list, tuple))):
+        raise ValueError(
+            f"extras: {extras!r}, expected True (every analysis beyond the paper's), False (none), None (the scale's "
+            f"study.extras) or a list of some of {', '.join(EXTRA_ANALYSES)}"
+        )
     params = load_params(scale)
     if extras is not None:
+        extras = extras if isinstance(extras, bool) else tuple(extras)
         params = replace(params, study=replace(params.study, extras=extras))
     paths = RunPaths.for_scale(params.scale, runs)
     reclaim_temporaries(paths.root, recursive=True)  # what a killed run left, before anything reads the tree
