@@ -168,7 +168,7 @@ lab: $(ENV)
 bench: $(NB_DIR)/03_models.ipynb bench-levers
 	$(PY) -m hmg bench --data $(RUNS)/data/large --policy $(RUNS)/models/scratch-large-s0
 
-# What buys the study's training steps per second (validation interval and windows, threads, runs at once):
+# What buys the study's training steps per second (validation interval and windows, threads, runs at once, torch.compile):
 # short runs of MoCapAct-Large's recipe on the scale's data (<figures>/bench_levers.*; a few minutes).
 bench-levers: $(RUNS)/data/.done
 	$(PY) -m hmg bench-levers --scale $(SCALE)

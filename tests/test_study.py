@@ -321,7 +321,8 @@ def test_training_runs_give_the_same_files_one_or_two_at_a_time(tiny_runs, tmp_p
 
 def test_the_training_levers_are_measured_on_real_runs(tiny_runs, capsys):
     paths, _ = tiny_runs
-    assert main(["bench-levers", "--scale", "smoke", "--runs", str(paths.root.parent), "--steps", "20"]) == 0
+    argv = ["bench-levers", "--scale", "smoke", "--runs", str(paths.root.parent), "--steps", "20", "--no-compile"]
+    assert main(argv) == 0  # (the compiled rows compile for a minute: make bench-levers measures them)
     table = pd.read_csv(paths.root / "figures" / "bench_levers.csv")
     assert list(table["runs at once"]) == [1, 1, 1, 1, 1, 2] and table["vs the study's"][0] == 1
     assert (table["s per step"] > 0).all() and table.setting[1] == "validation every 20 steps"

@@ -91,7 +91,8 @@ def bench_levers(args) -> int:
 
     if args.steps < 1:
         raise ValueError(f"--steps {args.steps}: expected >= 1")
-    print(measure(open_study(args.scale, args.runs), args.steps).to_markdown(index=False, floatfmt=".3g"))
+    table = measure(open_study(args.scale, args.runs), args.steps, args.compile)
+    print(table.to_markdown(index=False, floatfmt=".3g"))
     return 0
 
 
@@ -99,12 +100,15 @@ def add_bench_levers(verb) -> None:
     """`bench-levers` and its options."""
     p = verb(
         bench_levers,
-        "what buys training steps per second: validation interval and windows, threads, runs at once, on the "
-        "scale's Large set (make bench; alone on an idle machine)",
+        "what buys training steps per second: validation interval and windows, threads, runs at once, "
+        "torch.compile, on the scale's Large set (make bench; alone on an idle machine)",
         "bench-levers",
     )
     common(p)
     p.add_argument("--steps", type=int, default=200, help="steps of each measured run (default: 200)")
+    p.add_argument(
+        "--no-compile", dest="compile", action="store_false", help="leave out the rows with the network compiled"
+    )
 
 
 def bench_stream(args) -> int:
