@@ -18,10 +18,9 @@ def _code(nb: dict) -> list[str]:
     return ["".join(c["source"]) for c in cells]
 
 
-# The templates gained the `extras` parameter (the analyses beyond the paper's) and the history study its models
-# table after the committed study ran; the next `make figures` republishes the twins, and this mark then fails
-# (strict) until it is removed.
-STALE = {t.stem: "figures/ predates the templates' extras parameter; make figures republishes it" for t in TEMPLATES}
+# The history study is opt-in (make extras-history): its committed twin predates the re-sized default scale and
+# the template's named extras; `make extras` republishes it, and this mark then fails (strict) until it is removed.
+STALE = {"06_history": "figures/ predates the template's named extras; make extras republishes it"}
 PARAMS = [
     pytest.param(t, marks=pytest.mark.xfail(reason=STALE[t.stem], strict=True)) if t.stem in STALE else t
     for t in TEMPLATES
@@ -34,7 +33,8 @@ def test_every_template_has_its_executed_twin_in_the_committed_study(template):
     assert twin.is_file(), f"{twin}: missing, expected `make figures` to publish it"
     nb = json.loads(twin.read_text())
     assert _code(nb) == _code(json.loads(template.read_text()))  # the template's steps, as they ran
-    assert sum(bool(c.get("outputs")) for c in nb["cells"]) >= 2  # with its tables and status lines
+    code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+    assert code[-1].get("outputs") and sum(len(c.get("outputs", [])) for c in code) >= 2  # its tables, as they ran
     assert nb["metadata"]["papermill"]["parameters"]["scale"] == "default"
     for link in re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", twin.read_text()):
         assert not link.startswith("/") and (twin.parent / link).resolve().is_file(), link
