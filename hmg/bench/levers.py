@@ -11,13 +11,12 @@ the steps per second of the whole machine.
 
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
 import pandas as pd
 
-from hmg.io import save_table
+from hmg.io import read_jsonl, save_table
 from hmg.learn.train import train
 from hmg.study.study import MODELS, Study
 from hmg.study.training import in_parallel
@@ -48,7 +47,7 @@ def settings(study: Study, compiled: bool = True) -> list[tuple[str, dict, int]]
 
 def steady_seconds_per_step(run_dir: Path) -> float:
     """A run's wall seconds per step from its first logged step past a quarter of the run to its last."""
-    lines = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    lines = read_jsonl(run_dir / "log.jsonl")
     last = lines[-1]
     first = next(e for e in lines if e["step"] >= last["step"] // 4)
     return (last["wall_s"] - first["wall_s"]) / (last["step"] - first["step"])

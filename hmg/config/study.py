@@ -202,11 +202,12 @@ class StudyConfig:
     def in_effect(self) -> StudyConfig:
         """This config as the study runs it: the fields of the history study's parts that `extras` leaves out
         unset (no history study: no context curve, no cuts; no `contexts`: the curve's ends 1 and 32 alone)."""
-        history = self.includes("history")
-        contexts = self.context_lengths if self.includes("contexts") else (1, CONTEXT)
+        history, lengths = self.includes("history"), self.context_lengths
+        if not self.includes("contexts"):
+            lengths = tuple(k for k in lengths if k in (1, CONTEXT))
         return dataclasses.replace(
             self,
-            context_lengths=tuple(k for k in self.context_lengths if k in contexts) if history else (),
+            context_lengths=lengths if history else (),
             context_cuts=self.context_cuts if history else (),
             reduced_observations=self.reduced_observations if self.includes("reduced_observations") else None,
             history_dropout=self.history_dropout if self.includes("history_dropout") else 0.0,
