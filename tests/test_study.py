@@ -10,6 +10,7 @@ import pytest
 
 from hmg.__main__ import main
 from hmg.config import EXTRA_ANALYSES, REGIMES, DataConfig, Params, StudyConfig, load_params
+from hmg.config.study import HISTORY_ARMS
 from hmg.mocapact.dataset import read_split
 from hmg.paths import ROOT, RunPaths
 from hmg.study import MAIN, ModelSpec, Study, open_study
@@ -138,6 +139,8 @@ def test_each_analysis_beyond_the_papers_is_an_opt_in_of_its_own(tmp_path):
     # The Makefile's names (EXTRAS, make extras-NAME) are these.
     makefile = (ROOT / "Makefile").read_text()
     assert re.search(r"^EXTRA_NAMES\s*:= (.*)$", makefile, re.M).group(1).split() == list(EXTRA_ANALYSES)
+    # ... and the names that bring notebook 06 with them are the history study and its arms.
+    assert re.search(r"^HISTORY\s*:= (.*)$", makefile, re.M).group(1).split() == ["history", *HISTORY_ARMS]
 
 
 def test_the_scaling_curve_takes_the_stress_protocol_only_where_the_scale_asks():
