@@ -91,8 +91,8 @@ EXTRA_LIST  := $(sort $(subst $(comma), ,$(EXTRAS)))
 ifneq ($(filter-out all $(EXTRA_NAMES),$(EXTRA_LIST)),)
 $(error EXTRAS=$(EXTRAS): expected all or names of $(EXTRA_NAMES), separated by commas)
 endif
-NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability \
-             $(if $(filter all $(HISTORY),$(EXTRA_LIST)),06_history) 07_metrics 08_qualitative
+WITH_06   := $(if $(filter all $(HISTORY),$(EXTRA_LIST)),06_history)
+NOTEBOOKS := 01_data 02_pretrain 03_models 04_dataset_size 05_durability $(WITH_06) 07_metrics 08_qualitative
 MODE      := $(RUNS)/.extras-$(if $(EXTRA_LIST),$(subst $(space),+,$(EXTRA_LIST)),off)
 # --log-output: the notebooks' status lines (which run trains or evaluates, its step, the time left) reach the terminal
 PAPERMILL := $(PY) -m papermill -k python3 --execution-timeout 7200 --log-output
@@ -119,7 +119,7 @@ $(NB_DIR)/04_dataset_size.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/05_durability.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/06_history.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/07_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb \
-                            $(if $(EXTRAS),$(NB_DIR)/06_history.ipynb)
+                            $(if $(WITH_06),$(NB_DIR)/06_history.ipynb)
 $(NB_DIR)/08_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
 
 pretrain:    $(NB_DIR)/02_pretrain.ipynb

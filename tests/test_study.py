@@ -2,6 +2,7 @@
 
 import json
 import re
+import subprocess
 from dataclasses import replace
 
 import numpy as np
@@ -141,6 +142,21 @@ def test_each_analysis_beyond_the_papers_is_an_opt_in_of_its_own(tmp_path):
     assert re.search(r"^EXTRA_NAMES\s*:= (.*)$", makefile, re.M).group(1).split() == list(EXTRA_ANALYSES)
     # ... and the names that bring notebook 06 with them are the history study and its arms.
     assert re.search(r"^HISTORY\s*:= (.*)$", makefile, re.M).group(1).split() == ["history", *HISTORY_ARMS]
+
+
+@pytest.mark.parametrize(
+    ("extras", "runs_06"),
+    [("scaling", False), ("rival,scaling", False), ("history", True), ("contexts", True), ("all", True)],
+)
+def test_make_runs_notebook_06_only_with_the_history_study(extras, runs_06):
+    # What `make figures EXTRAS=...` would run, from scratch (-B) and without running it (-n).
+    plan = subprocess.run(
+        ["make", "-n", "-B", "figures", "SCALE=smoke", f"EXTRAS={extras}"],
+        cwd=ROOT, capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    executed = re.findall(r"papermill .*?notebooks/(\d\d_\w+)\.ipynb", plan)
+    expected = ["01_data", "02_pretrain", "03_models", "04_dataset_size", "05_durability", "07_metrics"]
+    assert sorted(executed) == sorted([*expected, "08_qualitative", *["06_history"] * runs_06])
 
 
 def test_the_scaling_curve_takes_the_stress_protocol_only_where_the_scale_asks():
