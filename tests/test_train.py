@@ -77,6 +77,12 @@ def test_three_regimes(tiny_runs, tmp_path):
     fig = learning_curves({"pretrain": out / "pre", "HMG": out / "hmg", "scratch": out / "s"})
     png, pdf = save_figure(fig, tmp_path / "fig", "learning_curves")
     assert png.stat().st_size > 10_000 and pdf.exists()
+    assert [ax.get_title().split(":")[0] for ax in fig.axes] == [
+        "pretraining",
+        "action MSE (train faint, validation dots)",
+    ]
+    # A plot of pretraining alone has no empty panel for the action models.
+    assert [ax.get_title().split(":")[0] for ax in learning_curves({"pretrain": out / "pre"}).axes] == ["pretraining"]
     # Rerunning a finished run does nothing and returns its record.
     mtime = (out / "s" / "last.pt").stat().st_mtime_ns
     assert run(paths, "scratch", "--steps", "20", "--data", "small", "--fraction", "0.5", "--out", str(out / "s")) == 0

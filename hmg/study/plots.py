@@ -17,21 +17,26 @@ matplotlib.use("Agg")  # the study writes its figures headless, in a notebook to
 
 
 def learning_curves(runs: dict[str, str | os.PathLike]):
-    """Training and validation MSE against step, one panel for pretraining (next observation) and one
-    for the action models; `runs` maps a label to a run directory."""
-    fig, (obs_ax, act_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    """Training and validation MSE against step, a panel for pretraining (next observation) and one for the
+    action models, each where `runs` (a label to a run directory) holds such runs."""
+    logs = {}
     for label, run_dir in runs.items():
-        log = read_jsonl(Path(run_dir) / "log.jsonl")
         regime = json.loads((Path(run_dir) / "config.json").read_text())["train"]["regime"]
-        ax = obs_ax if regime == "pretrain" else act_ax
-        (line,) = ax.plot([e["step"] for e in log], [e["train_mse"] for e in log], alpha=0.5, lw=1)
-        val = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
-        ax.plot(*zip(*val), "o-", color=line.get_color(), ms=3, label=f"{label} (val)")
-    for ax, title in (
-        (obs_ax, "pretraining: next-observation MSE (normalised)"),
-        (act_ax, "action MSE (train faint, validation dots)"),
-    ):
-        ax.set(title=title, xlabel="optimiser step", yscale="log")
+        logs.setdefault("pretrain" if regime == "pretrain" else "action", {})[label] = read_jsonl(
+            Path(run_dir) / "log.jsonl"
+        )
+    titles = {
+        "pretrain": "pretraining: next-observation MSE (normalised)",
+        "action": "action MSE (train faint, validation dots)",
+    }
+    kinds = [k for k in titles if k in logs]
+    fig, axes = plt.subplots(1, len(kinds), figsize=(5.5 * len(kinds), 4), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        for label, log in logs[kind].items():
+            (line,) = ax.plot([e["step"] for e in log], [e["train_mse"] for e in log], alpha=0.5, lw=1)
+            val = [(e["step"], e["val_mse"]) for e in log if "val_mse" in e]
+            ax.plot(*zip(*val), "o-", color=line.get_color(), ms=3, label=f"{label} (val)")
+        ax.set(title=titles[kind], xlabel="optimiser step", yscale="log")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     return fig
