@@ -18,16 +18,7 @@ def _code(nb: dict) -> list[str]:
     return ["".join(c["source"]) for c in cells]
 
 
-# The history study is opt-in (make extras-history): its committed twin predates the re-sized default scale and
-# the template's named extras; `make extras` republishes it, and this mark then fails (strict) until it is removed.
-STALE = {"06_history": "figures/ predates the template's named extras; make extras republishes it"}
-PARAMS = [
-    pytest.param(t, marks=pytest.mark.xfail(reason=STALE[t.stem], strict=True)) if t.stem in STALE else t
-    for t in TEMPLATES
-]
-
-
-@pytest.mark.parametrize("template", PARAMS, ids=[t.stem for t in TEMPLATES])
+@pytest.mark.parametrize("template", TEMPLATES, ids=[t.stem for t in TEMPLATES])
 def test_every_template_has_its_executed_twin_in_the_committed_study(template):
     twin = FIGURES / "notebooks" / template.name
     assert twin.is_file(), f"{twin}: missing, expected `make figures` to publish it"
