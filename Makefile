@@ -79,8 +79,8 @@ endif
 # The analyses beyond the paper's (hmg.config.EXTRA_ANALYSES: the history study, its arms, the rival IDM-Large,
 # the scaling curve's other sizes from scratch) run where EXTRAS names them (all: every one): by default where
 # the scale's study.extras is not false (not the default scale). `make extras` runs the whole study with them all,
-# `make extras-NAME` with one, on the same runs. A change of EXTRAS reruns the notebooks (their stamp), which
-# reuse every finished run and saved evaluation.
+# `make extras-NAME` with one, on the same runs. A change of EXTRAS reruns the notebooks from 03 on (their stamp),
+# which reuse every finished run and saved evaluation.
 NB_DIR      := $(RUNS)/notebooks
 EXTRA_NAMES := history contexts reduced_observations history_dropout rival scaling
 HISTORY     := history contexts reduced_observations history_dropout
@@ -105,13 +105,16 @@ NB_SRC    := $(filter-out hmg/__main__.py hmg/cli/% hmg/bench/% hmg/study/calibr
                           hmg/study/publish.py,$(wildcard hmg/*.py hmg/*/*.py))
 $(MODE):
 	@mkdir -p $(@D) && rm -f $(RUNS)/.extras-* && touch $@
-$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) $(MODE) | $(ENV)
+$(NB_DIR)/%.ipynb: notebooks/%.ipynb params/$(SCALE).yaml $(NB_SRC) | $(ENV)
 	@mkdir -p $(@D)
 	$(PY) -m hmg progress start $* --scale $(SCALE) --steps data $(NOTEBOOKS)
 	HMG_MAKE_PLAN=$(@D)/.make_plan.json $(PAPERMILL) $< $(@D)/.$*.tmp.ipynb $(NB_PARAMS) \
 	    && mv $(@D)/.$*.tmp.ipynb $@ || { rm -f $(@D)/.$*.tmp.ipynb; exit 1; }
 	$(PY) -m hmg progress done $* --scale $(SCALE)
 	$(PY) -m hmg publish $@ --scale $(SCALE)
+# The data, the pretraining and the filmstrips (HMG and MoCapAct-Large only) are the same whatever EXTRAS says, so
+# the stamp is not theirs; 08 waits for 05's records (order-only) without rerunning when 05 reruns.
+$(foreach n,$(filter-out 01_data 02_pretrain 08_qualitative,$(NOTEBOOKS)),$(NB_DIR)/$(n).ipynb): $(MODE)
 $(NB_DIR)/01_data.ipynb: $(RUNS)/data/.done
 $(NB_DIR)/02_pretrain.ipynb: $(NB_DIR)/01_data.ipynb
 $(NB_DIR)/03_models.ipynb: $(NB_DIR)/02_pretrain.ipynb
@@ -120,7 +123,7 @@ $(NB_DIR)/05_durability.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/06_history.ipynb: $(NB_DIR)/03_models.ipynb
 $(NB_DIR)/07_metrics.ipynb: $(NB_DIR)/04_dataset_size.ipynb $(NB_DIR)/05_durability.ipynb \
                             $(if $(WITH_06),$(NB_DIR)/06_history.ipynb)
-$(NB_DIR)/08_qualitative.ipynb: $(NB_DIR)/05_durability.ipynb
+$(NB_DIR)/08_qualitative.ipynb: $(RUNS)/data/.done | $(NB_DIR)/05_durability.ipynb
 
 pretrain:    $(NB_DIR)/02_pretrain.ipynb
 models:      $(NB_DIR)/03_models.ipynb

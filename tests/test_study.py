@@ -1,8 +1,10 @@
 """The study's own entry points: the calibration sweep and the study parameters, as tiny real runs."""
 
 import json
+import os
 import re
 import subprocess
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -18,6 +20,7 @@ from hmg.study import MAIN, ModelSpec, Study, open_study
 from hmg.study.calibrate import pretraining_seed
 from hmg.study.claims import Claims
 from hmg.study.history import history_names
+from hmg.study.progress import steps as progress_steps
 from hmg.study.scaling import crossing, protocols, scaling_names
 
 
@@ -144,19 +147,41 @@ def test_each_analysis_beyond_the_papers_is_an_opt_in_of_its_own(tmp_path):
     assert re.search(r"^HISTORY\s*:= (.*)$", makefile, re.M).group(1).split() == ["history", *HISTORY_ARMS]
 
 
+def _make_plan(*args: str) -> list[str]:
+    """The notebooks that `make` would run (-n: without running them; -o: the environment taken as built)."""
+    plan = subprocess.run(
+        ["make", "-n", "-o", ".venv/.installed", *args], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
+    return sorted(re.findall(r"papermill .*?notebooks/(\d\d_\w+)\.ipynb", plan))
+
+
 @pytest.mark.parametrize(
     ("extras", "runs_06"),
     [("scaling", False), ("rival,scaling", False), ("history", True), ("contexts", True), ("all", True)],
 )
 def test_make_runs_notebook_06_only_with_the_history_study(extras, runs_06):
-    # What `make figures EXTRAS=...` would run, from scratch (-B) and without running it (-n).
-    plan = subprocess.run(
-        ["make", "-n", "-B", "figures", "SCALE=smoke", f"EXTRAS={extras}"],
-        cwd=ROOT, capture_output=True, text=True, check=True,
-    ).stdout  # fmt: skip
-    executed = re.findall(r"papermill .*?notebooks/(\d\d_\w+)\.ipynb", plan)
     expected = ["01_data", "02_pretrain", "03_models", "04_dataset_size", "05_durability", "07_metrics"]
-    assert sorted(executed) == sorted([*expected, "08_qualitative", *["06_history"] * runs_06])
+    expected += ["08_qualitative", *["06_history"] * runs_06]
+    assert _make_plan("-B", "figures", "SCALE=smoke", f"EXTRAS={extras}") == sorted(expected)  # -B: from scratch
+
+
+def test_a_change_of_extras_reruns_the_notebooks_from_03_on(tmp_path):
+    # A finished make with EXTRAS=scaling: its data, stamp and executed notebooks, each newer than what it needs.
+    t = time.time() + 1000  # after every source file
+    order = ["data/.done", ".extras-scaling", *(f"notebooks/{n}.ipynb" for n in progress_steps()[1:])]
+    for i, name in enumerate(order):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).touch()
+        os.utime(tmp_path / name, (t + i, t + i))
+    make = ["figures", "SCALE=smoke", f"RUNS={tmp_path}"]
+    assert _make_plan(*make, "EXTRAS=scaling") == []
+    # Another EXTRAS: not the data, the pretraining or the filmstrips of HMG and MoCapAct-Large.
+    assert _make_plan(*make, "EXTRAS=history") == ["03_models", "04_dataset_size", "05_durability", "06_history",
+                                                   "07_metrics"]  # fmt: skip
+    assert _make_plan(*make, "EXTRAS=scaling,rival") == ["03_models", "04_dataset_size", "05_durability", "07_metrics"]
+    # New data: every notebook of the make.
+    os.utime(tmp_path / "data/.done", (t + 100, t + 100))
+    assert _make_plan(*make, "EXTRAS=scaling") == [n for n in progress_steps()[1:] if n != "06_history"]
 
 
 def test_the_scaling_curve_takes_the_stress_protocol_only_where_the_scale_asks():
