@@ -160,9 +160,8 @@ def _make_plan(*args: str) -> list[str]:
     [("scaling", False), ("rival,scaling", False), ("history", True), ("contexts", True), ("all", True)],
 )
 def test_make_runs_notebook_06_only_with_the_history_study(extras, runs_06):
-    expected = ["01_data", "02_pretrain", "03_models", "04_dataset_size", "05_durability", "07_metrics"]
-    expected += ["08_qualitative", *["06_history"] * runs_06]
-    assert _make_plan("-B", "figures", "SCALE=smoke", f"EXTRAS={extras}") == sorted(expected)  # -B: from scratch
+    expected = [n for n in progress_steps()[1:] if runs_06 or n != "06_history"]
+    assert _make_plan("-B", "figures", "SCALE=smoke", f"EXTRAS={extras}") == expected  # -B: from scratch
 
 
 def test_a_change_of_extras_reruns_the_notebooks_from_03_on(tmp_path):

@@ -22,9 +22,8 @@ def learning_curves(runs: dict[str, str | os.PathLike]):
     logs = {}
     for label, run_dir in runs.items():
         regime = json.loads((Path(run_dir) / "config.json").read_text())["train"]["regime"]
-        logs.setdefault("pretrain" if regime == "pretrain" else "action", {})[label] = read_jsonl(
-            Path(run_dir) / "log.jsonl"
-        )
+        kind = "pretrain" if regime == "pretrain" else "action"
+        logs.setdefault(kind, {})[label] = read_jsonl(Path(run_dir) / "log.jsonl")
     titles = {
         "pretrain": "pretraining: next-observation MSE (normalised)",
         "action": "action MSE (train faint, validation dots)",
