@@ -32,6 +32,11 @@ def test_a_step_records_its_time_and_the_next_make_counts_down_from_it(tmp_path,
     monkeypatch.setenv(progress.PLAN, str(progress.plan_path(notebooks)))
     say("training: 1 of 5 runs done")
     assert "training: 1 of 5 runs done | the whole make about 110 min left" in capsys.readouterr().out
+    say("training: 2 runs on Large", at_least_s=7200)  # training where the last make reused: its runs decide
+    assert (
+        "| the whole make at least 170 min left (its training to the earliest stops, then the last make's step times)"
+        in capsys.readouterr().out
+    )
     later = progress.remaining({**plan, "started": time.time() - 3000}, time.time())  # 50 min into its 60
     assert later.startswith("the whole make about 60 min left")
     overdue = progress.remaining({**plan, "started": time.time() - 5000}, time.time())  # longer than last time

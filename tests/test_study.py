@@ -309,24 +309,39 @@ def test_small_beyond_5s_is_decided_by_the_median_and_its_interval():
     assert verdict([4.9, 5.1] * 20) == "not supported"
 
 
-def test_the_status_line_names_each_running_run_its_step_and_the_time_left(tmp_path):
-    from hmg.io import write_json
-    from hmg.study.watch import training_line
+def test_the_status_line_names_each_running_run_its_step_and_the_time_left(tmp_path, capsys):
+    from concurrent.futures import ThreadPoolExecutor
 
-    done, running, queued = (tmp_path / n for n in ("done", "running", "queued"))
-    for d in (done, running, queued):
+    from hmg.config import TrainConfig
+    from hmg.io import write_json
+    from hmg.study.watch import training_line, watch_training
+
+    done, running, queued, waiting = (tmp_path / n for n in ("done", "running", "queued", "waiting"))
+    for d in (done, running, queued, waiting):
         d.mkdir()
     write_json(done / "record.json", {"steps": 100})
-    (running / "log.jsonl").write_text(
-        "".join(
-            json.dumps(e) + "\n" for e in ({"step": 100, "wall_s": 10.0, "val_mse": 0.5}, {"step": 200, "wall_s": 20.0})
-        )
-    )
-    line = training_line({done: 100, running: 1000, queued: 1000}, jobs=2)
-    assert line.startswith(
-        "training: 1 of 3 runs done, 1 running, 1 queued, at most 2 min left"
-    )  # 1800 steps at 0.1 s, 2 jobs
+
+    def log(run, *entries):
+        (run / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in entries))
+
+    log(running, {"step": 100, "wall_s": 10.0, "val_mse": 0.5}, {"step": 200, "wall_s": 20.0})
+    rule = TrainConfig(steps=1000, val_interval=100, patience=4)  # a best at 100 waits 400 steps: a stop at 500
+    configs = {done: rule, running: rule, queued: rule}
+    line, least = training_line(configs, jobs=2)
+    # At 0.1 s a step: at least 300 + 500 steps on 2 jobs, but no less than the queued run's 500; at most 800 + 1000.
+    assert line.startswith("training: 1 of 3 runs done, 1 running, 1 queued, at least 50 s, at most 2 min left")
+    assert least == pytest.approx(50.0)
     assert "running step 200/1000, best val 0.5 at 100" in line
+    # A run past its best's wait (its rule also waits for the trend to flatten) can stop at its next validation;
+    # a run without early stopping trains to its cap.
+    log(waiting, {"step": 100, "wall_s": 10.0, "val_mse": 0.5}, {"step": 650, "wall_s": 65.0})
+    _, least = training_line({waiting: rule}, jobs=2)
+    assert least == pytest.approx(5.0)  # 50 steps, to the validation at 700
+    _, least = training_line({waiting: TrainConfig(steps=1000, val_interval=100)}, jobs=2)
+    assert least == pytest.approx(35.0)  # 350 steps, to the cap
+    with ThreadPoolExecutor(1) as pool:  # while the runs train, a line every `every` seconds
+        watch_training([pool.submit(time.sleep, 0.25)], {running: rule}, jobs=1, every=0.1)
+    assert "] training: 0 of 1 runs done, 1 running, 0 queued, at least 30 s" in capsys.readouterr().out
 
 
 def test_training_runs_give_the_same_files_one_or_two_at_a_time(tiny_runs, tmp_path):

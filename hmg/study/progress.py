@@ -6,8 +6,10 @@ written as each step ends), and a plan for the step in progress that the status 
 
 The steps are the data and the notebooks in their order. A step that a killed make left and a later make
 resumes keeps the time it had spent up to its last status line. While a step runs, the time left is what the last
-make's step took minus what this one has taken so far (not below zero), plus the last make's times of the steps
-after it that have not run since it started: an estimate for `make figures` on the machine that made the table.
+make's step took minus what this one has taken so far (not below zero; while it trains, no less than the time its
+runs take to their earliest stops, for a step that trains where the last make reused), plus the last make's times of
+the steps after it that have not run since it started: an estimate for `make figures` on the machine that made the
+table.
 """
 
 from __future__ import annotations
@@ -84,23 +86,27 @@ def _ran_since(executed: Path, when: float) -> bool:
     return executed.exists() and executed.stat().st_mtime >= when
 
 
-def remaining(plan: dict, now: float) -> str:
-    """The whole make's time left, in words."""
-    if plan["expected_s"] is None and not plan["after_s"]:
+def remaining(plan: dict, now: float, at_least_s: float = 0.0) -> str:
+    """The whole make's time left, in words; the step in progress has at least `at_least_s` left (its
+    training's earliest stops), whatever the last make's step took."""
+    if plan["expected_s"] is None and not plan["after_s"] and not at_least_s:
         return "no estimate for the whole make yet: no step has a time from an earlier make"
     own = max((plan["expected_s"] or 0.0) - (now - plan["started"]), 0.0)
-    minutes = f"{'at least' if plan['unknown'] else 'about'} {(own + plan['after_s']) / 60:.0f} min"
-    line = f"the whole make {minutes} left (the last make's step times)"
+    floored = at_least_s > own
+    word = "at least" if plan["unknown"] or floored else "about"
+    source = ("its training to the earliest stops, then " if floored else "") + "the last make's step times"
+    line = f"the whole make {word} {(max(own, at_least_s) + plan['after_s']) / 60:.0f} min left ({source})"
     return line + (f"; no time yet for {', '.join(plan['unknown'])}" if plan["unknown"] else "")
 
 
-def status() -> str:
-    """The make's time left for a status line, where a make runs this process's step; else nothing."""
+def status(at_least_s: float = 0.0) -> str:
+    """The make's time left for a status line, where a make runs this process's step (which has at least
+    `at_least_s` left); else nothing."""
     path = os.environ.get(PLAN)
     if not path or not Path(path).exists():
         return ""
     alive_path(Path(path).parent).touch()
-    return remaining(json.loads(Path(path).read_text()), time.time())
+    return remaining(json.loads(Path(path).read_text()), time.time(), at_least_s)
 
 
 def done(step: str, figures: Path, notebooks: Path) -> float:

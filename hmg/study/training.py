@@ -57,14 +57,14 @@ def _train_runs(study: Study, runs: list[tuple[ModelSpec, int]], progress: bool,
     while the others idle); their records in the order given."""
     parallel = study.config.jobs
     order = sorted(range(len(runs)), key=lambda i: -expected_length(runs[i][0]))
-    caps = {study.run_dir(spec, s): study.train_config(spec, s).steps for spec, s in runs}
+    configs = {study.run_dir(spec, s): study.train_config(spec, s) for spec, s in runs}
     done = in_parallel(
         train_model,
         [(study, *runs[i], progress and parallel <= 1) for i in order],  # parallel: one bar over the runs
         parallel,
         f"{desc} ({parallel} at a time)",
         progress,
-        watch=caps,
+        watch=configs,
     )
     by_run = dict(zip(order, done))
     return [by_run[i] for i in range(len(runs))]
@@ -80,7 +80,7 @@ def expected_length(spec: ModelSpec) -> float:
 
 def in_parallel(fn, arg_tuples: list[tuple], jobs: int, desc: str, progress: bool = True, watch=None) -> list:
     """fn(*args) for each args, `jobs` processes at a time (in this process for jobs <= 1), in order.
-    `watch` (training run directory -> step cap): status lines while they train (hmg.study.watch)."""
+    `watch` (training run directory -> its TrainConfig): status lines while they train (hmg.study.watch)."""
     if jobs <= 1:
         return [fn(*args) for args in tqdm(arg_tuples, desc=desc, disable=not progress)]
     # spawn, not fork: a forked child would inherit the parent's torch thread pool

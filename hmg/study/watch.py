@@ -7,15 +7,18 @@ import time
 from concurrent.futures import Future, wait
 from pathlib import Path
 
+from hmg.config.train import TrainConfig
 from hmg.io import read_jsonl
+from hmg.learn.train import stopping_rule
 from hmg.study import progress
 
 EVERY_S = 30.0
 
 
-def say(line: str) -> None:
-    """A status line, with the whole make's time left where a make runs this step (hmg.study.progress)."""
-    make = progress.status()
+def say(line: str, at_least_s: float = 0.0) -> None:
+    """A status line, with the whole make's time left where a make runs this step (hmg.study.progress); the
+    step in progress has at least `at_least_s` left (its training's earliest stops)."""
+    make = progress.status(at_least_s)
     print(f"[{time.strftime('%H:%M:%S')}] {line}" + (f" | {make}" if make else ""), flush=True)
 
 
@@ -40,33 +43,50 @@ def run_status(run: Path) -> dict:
     }
 
 
-def training_line(caps: dict[Path, int], jobs: int) -> str:
-    """One line: runs finished, running and queued, the time left at most (every run to its step cap at
-    the running runs' pace; early stopping ends runs sooner), and each running run's step."""
-    status = {run: run_status(run) for run in caps}
+def earliest_stop(cfg: TrainConfig, status: dict) -> int:
+    """The first step at which an unfinished run can stop: its cap, or, under early stopping, the first
+    validation that lies its rule's wait beyond its best (or beyond a first validation, for a run without one)."""
+    rule = stopping_rule(cfg)
+    if rule.patience <= 0:
+        return cfg.steps
+    best_step = status["best"][1] if status.get("best") else rule.interval
+    after_step = -(-(status["step"] + 1) // rule.interval) * rule.interval  # the next validation
+    waited = -(-(best_step + rule.wait(best_step)) // rule.interval) * rule.interval
+    return min(cfg.steps, max(after_step, int(waited)))
+
+
+def _span(steps: list[float], jobs: int) -> float:
+    """The steps that `jobs` processes take for runs of `steps`: shared out, but no less than the longest run."""
+    return max(sum(steps) / max(jobs, 1), max(steps, default=0.0))
+
+
+def training_line(configs: dict[Path, TrainConfig], jobs: int) -> tuple[str, float]:
+    """One line: runs finished, running and queued, the time left at the running runs' pace (at least: every
+    run to its earliest stop; at most: to its step cap), and each running run's step; with the least, in seconds."""
+    status = {run: run_status(run) for run in configs}
     running = {run: s for run, s in status.items() if s["state"] == "running"}
-    left_steps = sum(caps[run] - s["step"] for run, s in status.items() if s["state"] != "finished")
-    queued = sum(s["state"] == "queued" for s in status.values())
-    line = (
-        f"training: {len(caps) - len(running) - queued} of {len(caps)} runs done, {len(running)} running, "
-        f"{queued} queued"
-    )
-    if running:
-        pace = sum(s["s_per_step"] for s in running.values()) / len(running)
-        line += f", at most {_minutes(pace * left_steps / max(jobs, 1))} left"
+    left = {run: s for run, s in status.items() if s["state"] != "finished"}
+    queued = len(left) - len(running)
+    line = f"training: {len(configs) - len(left)} of {len(configs)} runs done, {len(running)} running, {queued} queued"
+    if not running:
+        return line, 0.0
+    pace = sum(s["s_per_step"] for s in running.values()) / len(running)
+    least = pace * _span([earliest_stop(configs[r], s) - s["step"] for r, s in left.items()], jobs)
+    most = pace * _span([configs[r].steps - s["step"] for r, s in left.items()], jobs)
+    line += f", at least {_minutes(least)}, at most {_minutes(most)} left"
     for run, s in running.items():
         best = f", best val {s['best'][0]:.3g} at {s['best'][1]}" if s["best"] else ""
-        line += f" | {run.name} step {s['step']}/{caps[run]}{best}"
-    return line
+        line += f" | {run.name} step {s['step']}/{configs[run].steps}{best}"
+    return line, least
 
 
-def watch_training(futures: list[Future], caps: dict[Path, int], jobs: int, every: float = EVERY_S) -> None:
+def watch_training(futures: list[Future], configs: dict[Path, TrainConfig], jobs: int, every: float = EVERY_S) -> None:
     """Print `training_line` every `every` seconds until the futures are done."""
     pending = set(futures)
     while pending:
         _, pending = wait(pending, timeout=every)
         if pending:
-            say(training_line(caps, jobs))
+            say(*training_line(configs, jobs))
 
 
 class EvaluationClock:
