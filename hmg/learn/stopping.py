@@ -55,6 +55,12 @@ class StoppingRule:
         """Steps a run waits after its best validation before it stops."""
         return max(self.patience * self.interval, self.share * best_step)
 
+    def earliest_stop(self, best_step: int, step: int) -> int:
+        """The first validation after `step` at which a run whose best is at `best_step` can stop: the wait past
+        its best, and never before its next validation (progress and trend may hold it longer)."""
+        waited = best_step + self.wait(best_step)
+        return max(step // self.interval + 1, -int(-waited // self.interval)) * self.interval
+
     def stops(self, validations: list[tuple[int, float]]) -> bool:
         """Whether a run whose validations so far are `validations` ((step, MSE), in order; the last one
         just made) stops there."""

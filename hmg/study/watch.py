@@ -50,9 +50,7 @@ def earliest_stop(cfg: TrainConfig, status: dict) -> int:
     if rule.patience <= 0:
         return cfg.steps
     best_step = status["best"][1] if status.get("best") else rule.interval
-    after_step = -(-(status["step"] + 1) // rule.interval) * rule.interval  # the next validation
-    waited = -(-(best_step + rule.wait(best_step)) // rule.interval) * rule.interval
-    return min(cfg.steps, max(after_step, int(waited)))
+    return min(cfg.steps, rule.earliest_stop(best_step, status["step"]))
 
 
 def _span(steps: list[float], jobs: int) -> float:
