@@ -55,9 +55,12 @@ class StoppingRule:
         """Steps a run waits after its best validation before it stops."""
         return max(self.patience * self.interval, self.share * best_step)
 
-    def earliest_stop(self, best_step: int, step: int) -> int:
+    def earliest_stop(self, best_step: int, step: int) -> float:
         """The first validation after `step` at which a run whose best is at `best_step` can stop: the wait past
-        its best, and never before its next validation (progress and trend may hold it longer)."""
+        its best, and never before its next validation (progress and trend may hold it longer); inf where the
+        rule never stops a run (patience 0)."""
+        if self.patience <= 0:
+            return float("inf")
         waited = best_step + self.wait(best_step)
         return max(step // self.interval + 1, -int(-waited // self.interval)) * self.interval
 

@@ -47,10 +47,8 @@ def earliest_stop(cfg: TrainConfig, status: dict) -> int:
     """The first step at which an unfinished run can stop: its cap, or, under early stopping, the first
     validation that lies its rule's wait beyond its best (or beyond a first validation, for a run without one)."""
     rule = stopping_rule(cfg)
-    if rule.patience <= 0:
-        return cfg.steps
     best_step = status["best"][1] if status.get("best") else rule.interval
-    return min(cfg.steps, rule.earliest_stop(best_step, status["step"]))
+    return int(min(cfg.steps, rule.earliest_stop(best_step, status["step"])))
 
 
 def _span(steps: list[float], jobs: int) -> float:
